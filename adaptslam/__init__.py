@@ -1,0 +1,3 @@
+"""AdaptSLAM edge testbed: shared configuration, data paths and the `adaptslam` CLI."""
+
+__version__ = "0.1.0"
