@@ -1,0 +1,165 @@
+"""BruteForce baseline (paper §VIII): exhaustive search for Problems 1 and 2.
+
+Local (Problem 1, K_loc and K_fixed jointly): every K_loc of size min(l_loc, n) among the n
+candidates connected to k, and for each every K_fixed of size min(l_f, #adjacent anchors) among
+the anchor-pool keyframes adjacent to that K_loc. Only maximal sizes are enumerated: with all
+edge weights ≥ 1, log det Ĩ_loc grows when a connected keyframe or an anchor is added, so a
+maximal set is optimal (a smaller connected set can always be extended). Empty anchor pool →
+Problem 3 exhaustively, then the ORB-SLAM3 covisible fixed rule (base.py).
+
+Upload (Problem 2): every subset of the reachable candidates (see adaptslam.upload_problem),
+the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins.
+
+The search refuses (ValueError stating the count) when the number of combinations exceeds
+`cfg.bruteforce_max_combinations`. Evaluation is batched: Cholesky of stacks of matrices.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from slam.selection.adaptslam import upload_problem
+from slam.selection.base import (
+    FIXED_RULE_ORBSLAM3,
+    LocalSelection,
+    covisible_fixed,
+    finish_local,
+    local_component,
+    validate_local,
+    validate_upload,
+)
+from slam.uncertainty import PoseGraph
+
+CHUNK = 4096
+
+
+class TooManyCombinationsError(ValueError):
+    """The exhaustive search would exceed bruteforce_max_combinations."""
+
+
+def batch_logdet(W: np.ndarray, wa: np.ndarray, idx: np.ndarray,
+                 extra_diag: np.ndarray | None = None) -> np.ndarray:
+    """log det of Ĩ over universe indices idx[i] (N, n) (+ extra_diag (N, n)); −inf if
+    singular."""
+    N, n = idx.shape
+    if n == 0:
+        return np.zeros(N)
+    Wb = W[idx[:, :, None], idx[:, None, :]]
+    M = -Wb
+    d = np.arange(n)
+    M[:, d, d] = Wb.sum(axis=2) + wa[idx] + (0.0 if extra_diag is None else extra_diag)
+    out = np.full(N, -np.inf)
+    try:
+        L = np.linalg.cholesky(M)
+        return 2.0 * np.log(L[:, d, d]).sum(axis=1)
+    except np.linalg.LinAlgError:
+        for i in range(N):       # some are singular: do them one by one
+            with contextlib.suppress(np.linalg.LinAlgError):
+                out[i] = 2.0 * np.log(np.diagonal(np.linalg.cholesky(M[i]))).sum()
+    return out
+
+
+def _chunks(it: Iterator[tuple[int, ...]], n: int) -> Iterator[np.ndarray]:
+    while True:
+        block = list(itertools.islice(it, CHUNK))
+        if not block:
+            return
+        yield np.array(block, dtype=int).reshape(len(block), n)
+
+
+class Policy:
+    """Exhaustive search with a combination cap."""
+
+    name = "bruteforce"
+
+    def __init__(self, cfg: Any) -> None:
+        self.max_combinations = int(cfg.bruteforce_max_combinations)
+
+    def _check(self, count: int, what: str) -> None:
+        if count > self.max_combinations:
+            raise TooManyCombinationsError(
+                f"bruteforce: {what} needs {count} combinations, above "
+                f"selection.bruteforce_max_combinations = {self.max_combinations}")
+
+    def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
+                     anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
+        cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
+        comp = local_component(graph, new_kf, cands)
+        n = min(l_loc, len(comp))
+        pool_set = set(pool)
+        rel = sorted({nb for c in comp for nb in graph.neighbors(c) if nb in pool_set},
+                     key=graph.order)
+        nf = min(l_f, len(rel))
+        n_loc = math.comb(len(comp), n)
+        n_fix = math.comb(len(rel), nf) if pool else 1
+        self._check(n_loc * n_fix, f"Problem 1 (C({len(comp)},{n}) local × "
+                                   f"C({len(rel)},{nf}) fixed)")
+        W = graph.weight_matrix(comp)
+        wa = graph.weight_to_set(comp, [new_kf])
+        best_ld, best_loc, best_fix = -np.inf, (), ()
+        count = 0
+        if pool and rel:
+            Wfr = np.array([[graph.weight(c, f) for f in rel] for c in comp]).reshape(
+                len(comp), len(rel))
+        for block in _chunks(itertools.combinations(range(len(comp)), n), n):
+            lds = batch_logdet(W, wa, block)
+            count += len(block)
+            if not pool or not rel:
+                i = int(np.argmax(lds))
+                if lds[i] > best_ld:
+                    best_ld, best_loc, best_fix = float(lds[i]), tuple(block[i]), ()
+                continue
+            for row, ld in zip(block, lds, strict=True):
+                if not np.isfinite(ld):
+                    continue
+                adj = [j for j in range(len(rel)) if Wfr[row, j].any()]
+                k = min(l_f, len(adj))
+                combos = np.array(list(itertools.combinations(adj, k)), dtype=int).reshape(
+                    -1, k)
+                extra = Wfr[row][:, combos].sum(axis=2).T          # (n_combos, n)
+                lds_f = batch_logdet(W, wa, np.tile(row, (len(combos), 1)), extra)
+                count += len(combos)
+                i = int(np.argmax(lds_f))
+                if lds_f[i] > best_ld:
+                    best_ld = float(lds_f[i])
+                    best_loc, best_fix = tuple(row), tuple(rel[j] for j in combos[i])
+        k_loc = [comp[i] for i in best_loc]
+        stats = {"n_combinations": count}
+        if not pool:
+            fixed = covisible_fixed(graph, [new_kf, *k_loc], None, l_f)
+            return finish_local(graph, new_kf, k_loc, fixed, FIXED_RULE_ORBSLAM3, stats)
+        return finish_local(graph, new_kf, k_loc, list(best_fix), "bruteforce-joint", stats)
+
+    def select_upload(self, graph: PoseGraph, candidates: Sequence[int],
+                      on_edge: Sequence[int], sizes: Mapping[int, int],
+                      budget_bytes: float) -> list[int]:
+        cands, edge = validate_upload(graph, candidates, on_edge, sizes, budget_bytes)
+        gauge, prefix, base, pool, room = upload_problem(graph, cands, edge, sizes,
+                                                         float(budget_bytes))
+        if gauge is None or not pool:
+            return prefix
+        self._check(2 ** len(pool), f"Problem 2 (2^{len(pool)} subsets)")
+        universe = base + pool
+        W = graph.weight_matrix(universe)
+        wa = graph.weight_to_set(universe, [gauge])
+        cost = np.array([float(sizes[c]) for c in pool])
+        nb = len(base)
+        best_ld, best = -np.inf, ()
+        for r in range(len(pool) + 1):
+            for block in _chunks(itertools.combinations(range(len(pool)), r), r):
+                feas = cost[block].sum(axis=1) <= room + 1e-9 if r else np.ones(1, bool)
+                block = block[feas]
+                if not len(block):
+                    continue
+                idx = np.hstack([np.tile(np.arange(nb), (len(block), 1)), block + nb])
+                lds = batch_logdet(W, wa, idx)
+                i = int(np.argmax(lds))
+                if lds[i] > best_ld:
+                    best_ld, best = float(lds[i]), tuple(block[i])
+        return prefix + [pool[i] for i in best]

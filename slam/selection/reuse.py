@@ -1,0 +1,151 @@
+"""Alg. 3 — computation reuse: the gain log det Ĩ(Λ ∪ {n}) − log det Ĩ(Λ) of every candidate n.
+
+Notation (paper §VII-A-2, generalised so that Problem 2 can use it too): A = Ĩ(Λ) is the
+reduced Laplacian over the current free set (m × m; in Problem 3 the new keyframe k is the
+anchor), B = A⁻¹. A candidate n has weights a (m,) to the free set and w ≥ 0 to the anchors;
+d = w + Σ aᵢ. Adding n gives
+
+    Ĩ(Λ ∪ {n}) = [[A + diag(a), −a], [−aᵀ, d]]
+    det Ĩ(Λ ∪ {n}) = det(A + diag(a)) · (d − aᵀ (A + diag(a))⁻¹ a)              (14)
+
+Exact form used here (rank-s update restricted to the s nonzero aᵢ, S = supp(a)): with
+r = √a_S and M = I_s + diag(r) B_SS diag(r) (s × s, SPD),
+    det(A + diag(a)) = det(A) · det(M)                         (determinant lemma, rank s)
+    d − aᵀ(A + diag(a))⁻¹a = w + rᵀ M⁻¹ r                     (Woodbury; no cancellation)
+so  gain(n) = log det M + log(w + rᵀ M⁻¹ r). Both terms come from ONE Cholesky factorisation
+of the bordered matrix [[M, r], [rᵀ, Σa + 1]] (its last row is (L_M⁻¹ r)ᵀ), batched over all
+(Λ, n) pairs with numpy; only B_SS is needed, which is reused across candidates. This equals
+direct recomputation to rounding (tests: 1e-9).
+
+Approximate form (the paper's eq. (15)/(16)): (A + diag(a))⁻¹ ≈ B − Σᵢ cᵢ BᵢBᵢᵀ with
+cᵢ = aᵢ/(1 + aᵢBᵢᵢ) (rank-1 corrections summed independently), and eq. (16)'s product
+Πᵢ (1 + aᵢ[B − Σ_{j<i} cⱼBⱼBⱼᵀ]ᵢᵢ) for det(A + diag(a))/det(A). Exact when s ≤ 1; its error
+otherwise is measured by the benchmark (`approx_max_abs_err`).
+
+Direct form: build Ĩ(Λ ∪ {n}) for each candidate and take its Cholesky log det (the
+reference and the benchmark's baseline).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_TRIL_CACHE: dict[int, np.ndarray] = {}
+
+
+def _gather(Bs: np.ndarray, st: np.ndarray, a: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Support-restricted gather. Returns (a_S (N, s), B_SS (N, s, s), s); padding entries
+    have a = 0 (they reduce to identity rows in M, so padding is exact)."""
+    nz = a > 0
+    smax = int(nz.sum(axis=1).max()) if a.shape[1] else 0
+    if smax == 0:
+        return np.zeros((a.shape[0], 0)), np.zeros((a.shape[0], 0, 0)), 0
+    order = np.argsort(~nz, axis=1, kind="stable")[:, :smax]
+    aS = np.take_along_axis(a, order, axis=1)
+    BSS = Bs[st[:, None, None], order[:, :, None], order[:, None, :]]
+    return aS, BSS, smax
+
+
+def exact_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Exact gains (N,) for pairs (state st[i], candidate with weights a[i], w[i]).
+
+    Bs: (n_states, m, m) inverses B = A⁻¹; st: (N,) int; a: (N, m) ≥ 0; w: (N,) ≥ 0.
+    −inf where the candidate has no edge into the free set or anchors (d = 0).
+    """
+    aS, BSS, s = _gather(Bs, st, a)
+    with np.errstate(divide="ignore"):
+        if s == 0:
+            return np.log(w)
+        r = np.sqrt(aS)
+        P = np.empty((a.shape[0], s + 1, s + 1))
+        M = P[:, :s, :s]
+        np.multiply(r[:, :, None] * BSS, r[:, None, :], out=M)
+        idx = np.arange(s)
+        M[:, idx, idx] += 1.0
+        P[:, :s, s] = r
+        P[:, s, :s] = r
+        P[:, s, s] = aS.sum(axis=1) + 1.0
+        L = np.linalg.cholesky(P)
+        diag = L[:, idx, idx]
+        logdet_M = 2.0 * np.log(diag).sum(axis=1)
+        rMr = np.square(L[:, s, :s]).sum(axis=1)
+        return logdet_M + np.log(w + rMr)
+
+
+def approx_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The paper's approximate gains via eq. (15)/(16) (same arguments as exact_gains).
+    −inf where the approximation leaves the domain of log (or d = 0)."""
+    aS, BSS, s = _gather(Bs, st, a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if s == 0:
+            return np.log(w)
+        idx = np.arange(s)
+        Bd = BSS[:, idx, idx]
+        c = aS / (1.0 + aS * Bd)
+        u = np.einsum("nij,nj->ni", BSS, aS)
+        q = (aS * u).sum(axis=1) - (c * u * u).sum(axis=1)          # a (A')⁻¹ aᵀ by (15)
+        tril = _TRIL_CACHE.get(s)
+        if tril is None:
+            tril = _TRIL_CACHE.setdefault(s, np.tril(np.ones((s, s)), -1))
+        corr = np.einsum("nij,nj,ij->ni", BSS * BSS, c, tril)        # Σ_{j<i} c_j B_ij²
+        fac = 1.0 + aS * (Bd - corr)                                  # eq. (16) factors
+        logdet_ratio = np.log(fac).sum(axis=1)
+        out = logdet_ratio + np.log(w + aS.sum(axis=1) - q)
+        out[~np.isfinite(out)] = -np.inf
+        return out
+
+
+def reduced_from_weights(W: np.ndarray, wa: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """Ĩ over universe indices `free`: induced weights W[free, free], anchor weights wa."""
+    Wf = W[np.ix_(free, free)]
+    L = -Wf
+    L[np.diag_indices_from(L)] = Wf.sum(axis=1) + wa[free]
+    return L
+
+
+def logdet_or_ninf(M: np.ndarray) -> float:
+    """Cholesky log det, −inf if M is not positive definite; 0 for an empty matrix."""
+    if M.shape[0] == 0:
+        return 0.0
+    try:
+        L = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return -np.inf
+    return 2.0 * float(np.log(np.diagonal(L)).sum())
+
+
+def direct_gains(W: np.ndarray, wa: np.ndarray, frees: list[np.ndarray], logdets: list[float],
+                 st: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Reference gains by recomputing the Cholesky log det of Ĩ(Λ ∪ {n}) for each pair.
+
+    W: (U, U) weights; wa: (U,) weights to the anchors; frees[j]: universe indices of state
+    j's free set; logdets[j]: its log det; st, cand: (N,) state index and candidate index."""
+    out = np.empty(len(st))
+    for i, (j, n) in enumerate(zip(st.tolist(), cand.tolist(), strict=True)):
+        free = np.append(frees[j], n)
+        out[i] = logdet_or_ninf(reduced_from_weights(W, wa, free)) - logdets[j]
+    return out
+
+
+def grow_inverse(B: np.ndarray, a: np.ndarray, w: float) -> np.ndarray:
+    """Inverse of Ĩ(Λ ∪ {n}) from B = Ĩ(Λ)⁻¹ (Woodbury on supp(a), then bordering), O(m²s).
+    The new node is the last row/column."""
+    m = B.shape[0]
+    S = np.flatnonzero(a > 0)
+    if S.size:
+        r = np.sqrt(a[S])
+        G = B[:, S] * r                                    # (m, s)
+        M = np.eye(S.size) + r[:, None] * B[np.ix_(S, S)] * r[None, :]
+        X = np.linalg.solve(M, np.column_stack([G.T, r]))  # (s, m+1)
+        Ainv = B - G @ X[:, :m]
+        schur = w + float(r @ X[:, m])                     # d − aᵀ(A')⁻¹a
+        u = Ainv[:, S] @ a[S]
+    else:
+        Ainv, schur, u = B, w, np.zeros(m)
+    out = np.empty((m + 1, m + 1))
+    out[:m, :m] = Ainv + np.outer(u, u) / schur
+    out[:m, m] = u / schur
+    out[m, :m] = u / schur
+    out[m, m] = 1.0 / schur
+    return out
