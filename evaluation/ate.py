@@ -180,11 +180,28 @@ def quat_to_rot(q_wxyz: np.ndarray) -> np.ndarray:
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """(N,3,3) rotations -> (N,4) quaternions w,x,y,z with w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    xyzw = Rotation.from_matrix(np.asarray(R, np.float64).reshape(-1, 3, 3)).as_quat()
-    q = xyzw[:, [3, 0, 1, 2]]
+    """(N,3,3) rotations -> (N,4) unit quaternions w,x,y,z with w >= 0 (Shepperd's method)."""
+    R = np.asarray(R, np.float64).reshape(-1, 3, 3)
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    diag = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
+    case = np.where(tr > diag.max(axis=1), 3, diag.argmax(axis=1))
+    q = np.empty((R.shape[0], 4))
+    m = case == 3
+    s = np.sqrt(np.maximum(1.0 + tr[m], 1e-300)) * 2.0
+    q[m] = np.stack([0.25 * s, (R[m, 2, 1] - R[m, 1, 2]) / s, (R[m, 0, 2] - R[m, 2, 0]) / s,
+                     (R[m, 1, 0] - R[m, 0, 1]) / s], axis=1)
+    for k, (i, j, l) in enumerate(((0, 1, 2), (1, 2, 0), (2, 0, 1))):
+        m = case == k
+        if not m.any():
+            continue
+        s = np.sqrt(np.maximum(1.0 + R[m, i, i] - R[m, j, j] - R[m, l, l], 1e-300)) * 2.0
+        qq = np.empty((int(m.sum()), 4))
+        qq[:, 0] = (R[m, l, j] - R[m, j, l]) / s
+        qq[:, 1 + i] = 0.25 * s
+        qq[:, 1 + j] = (R[m, j, i] + R[m, i, j]) / s
+        qq[:, 1 + l] = (R[m, l, i] + R[m, i, l]) / s
+        q[m] = qq
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 0] < 0] *= -1
     return q
 

@@ -56,3 +56,12 @@ def write_euroc_like_run(run_dir: Path, gt: PoseArrays, sigma_m: float, seed: in
         "sequence": "V101", "policy": "adaptslam", "mode": "stereo", "trace": "foot1",
         "scale": 1.0, "seed": seed, "frames": len(est), "status": "complete",
     }))
+
+
+def free_tcp_port() -> int:
+    """A currently free TCP port on 127.0.0.1."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

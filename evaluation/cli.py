@@ -1,0 +1,150 @@
+"""`adaptslam report` and `adaptslam evaluate` (heavy imports stay inside the handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+DB_NAME = "results.sqlite"
+
+
+def register(subparsers: Any) -> None:
+    """Add the `report` and `evaluate` commands."""
+    pr = subparsers.add_parser(
+        "report", help="tables, Markdown + PNG plots and run.rrd from stored runs or a run dir",
+        description=(
+            "Two modes. (1) --run-dir DIR: evaluate one device out dir (trajectory.txt, "
+            "summary.json, telemetry.jsonl if present): RMS ATE/RPE against the sequence's "
+            "ground truth (SE(3) alignment; Sim(3) for monocular), telemetry metrics, one run "
+            "row + metric rows in the results store, report.md, trajectory/ATE/latency/link "
+            "PNGs and run.rrd (rerun) in --out (default: the run dir). (2) otherwise: print a "
+            "table of the stored runs (all, or --runs ID...) and write report.md, "
+            "ate_by_policy.png (box plots over trials) and latency_by_policy.png (Table I "
+            "layout) into --out (default <results>/report)."),
+    )
+    pr.add_argument("--runs", nargs="+", metavar="ID", help="run ids to include (default all)")
+    pr.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <results>/{DB_NAME})")
+    pr.add_argument("--out", type=Path, default=None, help="output folder")
+    pr.add_argument("--run-dir", type=Path, default=None,
+                    help="evaluate this device out dir instead of reporting stored runs")
+    pr.add_argument("--gt", default=None,
+                    help="ground truth (catalogue name, csv or TUM file) for --run-dir; "
+                    "default: from summary.json's sequence")
+    pr.add_argument("--run-id", default=None, help="run id to store --run-dir under")
+    pr.add_argument("--no-rrd", action="store_true", help="skip writing run.rrd")
+    pr.add_argument("--no-store", action="store_true", help="do not write the results store")
+    pr.add_argument("--json", action="store_true", help="print the result as JSON")
+    pr.set_defaults(func=_report)
+
+    pe = subparsers.add_parser(
+        "evaluate", help="collector service: telemetry → metrics, store, report, run.rrd",
+        description=(
+            "Open a Zenoh session on the management network (--listen and/or --connect "
+            "endpoints, e.g. tcp/0.0.0.0:7450), subscribe to telemetry/** from device, edge and "
+            "netem, count + log malformed messages, and when a device sends its 'run end' "
+            "event evaluate that run into <out>/<run-id>/ (telemetry.jsonl, summary.json, "
+            "report.md, PNGs, run.rrd) and the results store. With --until-run-end it exits "
+            "after --expect-devices runs have ended (for compose); runs still open at "
+            "--timeout are evaluated as incomplete."),
+    )
+    pe.add_argument("--listen", nargs="+", default=[], metavar="EP", help="endpoints to listen on")
+    pe.add_argument("--connect", nargs="+", default=[], metavar="EP", help="endpoints to connect")
+    pe.add_argument("--out", type=Path, default=None, help="results root (default <results>)")
+    pe.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <out>/{DB_NAME})")
+    pe.add_argument("--expect-devices", type=int, default=1, help="runs to wait for (default 1)")
+    pe.add_argument("--until-run-end", action="store_true",
+                    help="exit once --expect-devices runs ended (else run until Ctrl-C)")
+    pe.add_argument("--timeout", type=float, default=None,
+                    help="give up after this many seconds (open runs → incomplete)")
+    pe.add_argument("--no-rrd", action="store_true", help="skip writing run.rrd")
+    live = pe.add_mutually_exclusive_group()
+    live.add_argument("--spawn", action="store_true", help="also stream live to a new viewer")
+    live.add_argument("--rerun-connect", default=None, metavar="URL",
+                      help="also stream live to a viewer, e.g. rerun+http://host:9876/proxy")
+    pe.set_defaults(func=_evaluate)
+
+
+def _default_db(db: Path | None, root: Path) -> Path:
+    return db if db is not None else root / DB_NAME
+
+
+def _report(args: argparse.Namespace) -> int:
+    from adaptslam.paths import results_root
+
+    if args.run_dir is not None:
+        from evaluation.groundtruth import load_groundtruth
+        from evaluation.report import write_run_report
+
+        if not args.run_dir.is_dir():
+            raise FileNotFoundError(f"--run-dir {args.run_dir}: not a folder")
+        gt = load_groundtruth(args.gt) if args.gt else None
+        db = None if args.no_store else _default_db(args.db, results_root())
+        res = write_run_report(args.run_dir, out_dir=args.out, db=db, gt=gt,
+                               run_id=args.run_id, rrd=not args.no_rrd)
+        if args.json:
+            print(json.dumps({k: res[k] for k in ("run_id", "status", "files", "seconds",
+                                                  "notes")}, indent=1))
+        else:
+            ate = res["metrics"].get("ate_rmse", (None, ""))[0]
+            print(f"run {res['run_id']}: ATE RMSE {ate if ate is None else f'{ate:.4f} m'}, "
+                  f"{res['seconds']:.2f} s; report {res['files']['report']}")
+            for n in res["notes"]:
+                print(f"  note: {n}")
+        return 0
+    from evaluation.report import write_runs_report
+
+    db = _default_db(args.db, results_root())
+    if not db.is_file():
+        raise FileNotFoundError(f"results store {db} does not exist (evaluate a run first)")
+    out = args.out if args.out is not None else results_root() / "report"
+    res = write_runs_report(db, out, args.runs)
+    if args.json:
+        print(json.dumps(res, indent=1))
+    else:
+        print(f"{res['runs']} runs; report {res['files']['report']}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from adaptslam.paths import results_root
+    from evaluation.collector import Collector
+    from wire.session import open_session
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s evaluate %(message)s")
+    if not args.listen and not args.connect:
+        raise ValueError("evaluate: give --listen and/or --connect endpoints")
+    if args.expect_devices < 1:
+        raise ValueError("--expect-devices must be ≥ 1")
+    root = args.out if args.out is not None else results_root()
+    root.mkdir(parents=True, exist_ok=True)
+    live = None
+    if args.spawn or args.rerun_connect:
+        from evaluation.rerun_log import RunRecorder
+
+        live = RunRecorder(None, spawn=args.spawn, connect=args.rerun_connect)
+    session = open_session(args.listen, args.connect)
+    col = Collector(session, root, db=_default_db(args.db, root), rrd=not args.no_rrd,
+                    live=live).start()
+    logging.info("listening on telemetry/** (listen=%s connect=%s)", args.listen, args.connect)
+    try:
+        if args.until_run_end:
+            done = col.wait_runs(args.expect_devices, args.timeout)
+        else:
+            done = col.wait_runs(1 << 30, args.timeout)
+    except KeyboardInterrupt:
+        done = col.results
+    finally:
+        col.close()
+        session.close()
+        if live is not None:
+            live.close()
+    for r in done:
+        logging.info("run %s (%s): %s → %s", r["run_id"], r["device_id"], r["status"],
+                     r["out_dir"])
+    logging.info("received %d messages, %d malformed", col.received, col.malformed.count)
+    return 0 if len(done) >= (args.expect_devices if args.until_run_end else 0) else 1
