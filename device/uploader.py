@@ -1,0 +1,358 @@
+"""The device's side of the offload loop: upload selection under a byte budget, acks, map merge.
+
+`Uploader` implements the `EdgeLink` protocol the device loop calls:
+    on_keyframe(kf, covis=None)   a keyframe was inserted (slam.map.KeyFrame; covis = {other
+                                  keyframe id: shared map points}, default kf.extra["covis"])
+    on_keyframe_removed(kf_id)    the device culled a keyframe (it stops being a candidate)
+    tick(seq_time_s)              called once per frame; every `upload.window_s` it uploads
+    poll_map() -> [(kf_id, T_w_c)] optimised poses merged since the last poll (K_g,user)
+    close()
+
+Every window Δt: D = capacity × Δt × share (bytes).
+  --budget oracle:    capacity = the link's current raw capacity (`Endpoint.capacity_bps()`:
+                      the in-process link's trace, or netem's `control/netem/capacity`).
+  --budget estimated: D = r̂ × Δt with r̂ the device's own delivery-rate estimate (what it
+                      gets, share already included): per acked keyframe, B / (t_ack −
+                      max(t_sent, t_previous_ack)), EWMA α = 0.25 (BBR-style: back-to-back
+                      acks measure the bottleneck rate). Before the first ack, one keyframe
+                      per window is sent as a probe.
+The budget is a token bucket (unused budget carries over, capped at D + the largest message)
+and nothing is sent while more than one window of bytes is still queued at the sender. The
+upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`); d = the exact
+encoded message size. Sent-but-unacked keyframes are excluded; without an ack within
+`retx_s` they become candidates again (the edge dedupes by id, so a resend is never applied
+twice). Acked ids form K_g,edge. Map downlinks newer than the merged version are merged (poses
+→ K_g,user, anchor candidates) and acked with a MapAck, which is also sent every window as a
+heartbeat so a restarted edge resends what the device lacks.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from wire import keys
+from wire.schemas import (
+    ImuDelta,
+    KeyframeUpload,
+    KfAck,
+    MapAck,
+    MapDownlink,
+    WireError,
+    decode,
+    encode,
+)
+from wire.telemetry import NullSink, TelemetrySink
+from wire.transport import Endpoint
+
+log = logging.getLogger(__name__)
+
+
+class EdgeLink(Protocol):
+    """What the device loop needs from its connection to the edge."""
+
+    def on_keyframe(self, kf: Any, covis: Mapping[int, int] | None = None) -> None: ...
+    def on_keyframe_removed(self, kf_id: int) -> None: ...
+    def tick(self, seq_time_s: float) -> None: ...
+    def poll_map(self) -> list[tuple[int, np.ndarray]]: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class CameraInfo:
+    """Rectified left camera intrinsics (px), stereo baseline (m), image size (px)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline_m: float
+    width: int
+    height: int
+
+    @classmethod
+    def from_camera(cls, cam: Any) -> CameraInfo:
+        """From slam.camera.StereoCamera (fx, fy, cx, cy, baseline, width, height)."""
+        return cls(float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                   float(cam.baseline), int(cam.width), int(cam.height))
+
+
+def imu_delta_of(kf: Any) -> ImuDelta | None:
+    """ImuDelta from a KeyFrame's gtsam preintegration (prev_kf_id → kf), None without one."""
+    pim, prev = getattr(kf, "preint", None), getattr(kf, "prev_kf_id", None)
+    if pim is None or prev is None:
+        return None
+    try:
+        cov = np.asarray(pim.preintMeasCov(), np.float64)[:9, :9]
+        b = pim.biasHat()
+        return ImuDelta(int(prev), float(pim.deltaTij()), np.asarray(pim.deltaRij().matrix()),
+                        np.asarray(pim.deltaVij(), float), np.asarray(pim.deltaPij(), float),
+                        np.asarray(b.gyroscope(), float), np.asarray(b.accelerometer(), float),
+                        0.5 * (cov + cov.T))
+    except (AttributeError, TypeError, ValueError) as e:
+        log.warning("keyframe %s: cannot read its IMU preintegration: %s", kf.id, e)
+        return None
+
+
+def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_id: str
+                     ) -> KeyframeUpload:
+    """KeyframeUpload for a slam.map.KeyFrame (current pose, covisibility, IMU delta)."""
+    cov = np.array(sorted((int(a), int(w)) for a, w in covis.items() if w > 0),
+                   np.int64).reshape(-1, 2)
+    return KeyframeUpload(
+        device_id=device_id, kf_id=int(kf.id), t_ns=int(kf.t_ns),
+        T_w_c=np.asarray(kf.T_w_c, np.float64), keypoints=np.asarray(kf.keypoints, np.float32),
+        descriptors=np.asarray(kf.descriptors, np.uint8), depth=np.asarray(kf.depth, np.float32),
+        covis=cov, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, baseline_m=cam.baseline_m,
+        width=cam.width, height=cam.height, imu=imu_delta_of(kf))
+
+
+@dataclass
+class UploadStats:
+    """Per-window records (seq time s, D bytes, sent bytes, candidate bytes) and counters."""
+
+    windows: list[tuple[float, float, int, int]] = field(default_factory=list)
+    sent_msgs: int = 0
+    sent_bytes: int = 0
+    resent: int = 0
+    queue_full: int = 0
+    acks: int = 0
+    maps_merged: int = 0
+    maps_rejected: int = 0
+    bad_messages: int = 0
+
+    def link_use(self) -> float | None:
+        """Σ sent / Σ D over windows where the budget binds (candidate bytes > D)."""
+        b = [(d, s) for _, d, s, c in self.windows if c > d and d > 0]
+        tot = sum(d for d, _ in b)
+        return sum(s for _, s in b) / tot if tot > 0 else None
+
+
+class Uploader:
+    """EdgeLink over a wire Endpoint (see module doc)."""
+
+    def __init__(self, endpoint: Endpoint, camera: CameraInfo, *, device_id: str = "dev0",
+                 window_s: float = 1.0, share: float = 1.0, budget: str = "oracle",
+                 policy: Any = None, policy_name: str = "adaptslam", selection_cfg: Any = None,
+                 inertial: bool = False, telemetry: TelemetrySink | None = None,
+                 clock: Callable[[], float] | None = None, retx_s: float | None = None,
+                 ewma_alpha: float = 0.25):
+        from slam.uncertainty import PoseGraph
+
+        if budget not in ("oracle", "estimated"):
+            raise ValueError(f"budget {budget!r}: expected oracle or estimated")
+        if window_s <= 0 or not 0 < share <= 1:
+            raise ValueError("window_s must be > 0 and share in (0, 1]")
+        if policy is None:
+            from slam.selection.base import get_policy
+            policy = get_policy(policy_name, selection_cfg)
+        self.ep, self.cam, self.dev = endpoint, camera, keys.check_device_id(device_id)
+        self.window_s, self.share, self.budget = window_s, share, budget
+        self.policy, self.inertial = policy, inertial
+        self.tel = telemetry or NullSink()
+        self._clock = clock
+        self.retx_s = retx_s if retx_s is not None else max(5.0, 5 * window_s)
+        self.alpha = ewma_alpha
+        min_w = getattr(selection_cfg, "min_covis_weight", 1) if selection_cfg else 1
+        imu_w = getattr(selection_cfg, "imu_weight", 500.0) if selection_cfg else 500.0
+        self.graph = PoseGraph(imu_weight=imu_w, min_covis_weight=min_w)
+        self._lock = threading.RLock()
+        self._kfs: dict[int, Any] = {}
+        self._covis: dict[int, dict[int, int]] = {}
+        self._sizes: dict[int, int] = {}
+        self.acked: set[int] = set()                       # K_g,edge
+        self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
+        self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
+        self.map_version = 0
+        self._updates: list[tuple[int, np.ndarray]] = []
+        self._now = 0.0
+        self._next_window: float | None = None
+        self._tokens = 0.0
+        self._rate: float | None = None                    # bytes/s estimate
+        self._last_ack_t: float | None = None
+        self.stats = UploadStats()
+        self.ep.subscribe(keys.ack(self.dev), self._on_message)
+        self.ep.subscribe(keys.map_down(self.dev), self._on_message)
+
+    # ---------------------------------------------------------------- device → uploader
+    def now(self) -> float:
+        """The clock used for ack timing (the link's time, or the last tick's time)."""
+        return self._clock() if self._clock else self._now
+
+    def on_keyframe(self, kf: Any, covis: Mapping[int, int] | None = None) -> None:
+        """Register a new keyframe as an upload candidate (size = its encoded message)."""
+        cv = dict(covis if covis is not None else getattr(kf, "extra", {}).get("covis", {}))
+        with self._lock:
+            kid = int(kf.id)
+            if kid in self._kfs:
+                return
+            self.graph.add_keyframe(kid, imu_to_previous=self.inertial and len(self.graph) > 0)
+            for other, w in cv.items():
+                if other in self.graph and other != kid:
+                    self.graph.set_covisibility(kid, int(other), int(w))
+            self._kfs[kid], self._covis[kid] = kf, {int(a): int(w) for a, w in cv.items()}
+            self._sizes[kid] = len(encode(keyframe_message(kf, cv, self.cam, self.dev)))
+
+    def on_keyframe_removed(self, kf_id: int) -> None:
+        """The device culled a keyframe: it is no longer a candidate (graph node removed)."""
+        with self._lock:
+            if kf_id in self._kfs and kf_id not in self.acked and kf_id not in self.in_flight:
+                self._kfs.pop(kf_id)
+                self._sizes.pop(kf_id, None)
+                if kf_id in self.graph:
+                    self.graph.remove_keyframe(kf_id)
+
+    def candidates(self) -> list[int]:
+        """K \\ K_g,edge minus keyframes in flight."""
+        with self._lock:
+            return [k for k in self._kfs if k not in self.acked and k not in self.in_flight]
+
+    # ---------------------------------------------------------------- windows
+    def tick(self, seq_time_s: float) -> None:
+        """Advance to seq_time_s; run an upload window when one is due."""
+        self._now = float(seq_time_s)
+        if self._next_window is None:
+            self._next_window = self._now
+        while self._now >= self._next_window:
+            self._window(self._next_window)
+            self._next_window += self.window_s
+
+    def _budget(self) -> tuple[float, float | None]:
+        cap = self.ep.capacity_bps()
+        if self.budget == "oracle":
+            return (cap or 0.0) * self.window_s * self.share / 8.0, cap
+        if self._rate is None:
+            return 0.0, cap
+        return self._rate * self.window_s, cap
+
+    def _window(self, t: float) -> None:
+        with self._lock:
+            now = self.now()
+            for k, (sent_at, _) in list(self.in_flight.items()):
+                if now - sent_at > self.retx_s:
+                    del self.in_flight[k]            # back to candidates
+                    self.stats.resent += 1
+            D, cap = self._budget()
+            max_msg = max(self._sizes.values(), default=0)
+            self._tokens = min(self._tokens + D, D + max_msg)
+            cands = self.candidates()
+            cand_bytes = sum(self._sizes[c] for c in cands)
+            queued = self.ep.queued_bytes()
+            budget = self._tokens
+            probe = self.budget == "estimated" and self._rate is None and not self.in_flight
+            if probe and cands:
+                budget = max(budget, min(self._sizes[c] for c in cands))
+            sent = 0
+            if cands and budget > 0 and queued <= max(D, 0.0):
+                t0 = time.perf_counter()
+                on_edge = [k for k in self.acked if k in self.graph]
+                chosen = self.policy.select_upload(self.graph, cands, on_edge,
+                                                   {c: self._sizes[c] for c in cands}, budget)
+                self.tel.emit("latency", t, {"stage": "upload_selection",
+                                             "ms": (time.perf_counter() - t0) * 1e3})
+                for c in sorted(chosen):
+                    kf = self._kfs[c]
+                    data = encode(keyframe_message(kf, self._covis[c], self.cam, self.dev))
+                    if not self.ep.send(keys.kf_up(self.dev), data):
+                        self.stats.queue_full += 1
+                        break
+                    self.in_flight[c] = (now, len(data))
+                    sent += len(data)
+                    self.stats.sent_msgs += 1
+                    self.stats.sent_bytes += len(data)
+                    self.tel.emit("keyframe", t, {"kf_id": c, "t_s": kf.t_ns * 1e-9,
+                                                  "role": "uploaded",
+                                                  "T_w_b": np.ravel(kf.T_w_c)})
+            self._tokens = max(0.0, self._tokens - sent)
+            self.stats.windows.append((t, D, sent, cand_bytes))
+            self.tel.emit("budget", t, {"D_bytes": D, "window_s": self.window_s,
+                                        "source": self.budget})
+            self.tel.emit("bytes", t, {"direction": "up", "bytes": sent,
+                                       "window_s": self.window_s})
+            if cap is not None:
+                self.tel.emit("capacity", t, {"direction": "up", "bps": cap})
+            self._heartbeat(t)
+
+    def _heartbeat(self, t: float) -> None:
+        self.ep.send(keys.map_ack(self.dev), encode(MapAck(self.dev, self.map_version, t)))
+
+    # ---------------------------------------------------------------- edge → device
+    def _on_message(self, key: str, data: bytes) -> None:
+        try:
+            msg = decode(data)
+        except WireError as e:
+            self.stats.bad_messages += 1
+            log.warning("bad message on %s: %s", key, e)
+            return
+        if getattr(msg, "device_id", None) != self.dev:
+            self.stats.bad_messages += 1
+            return
+        if isinstance(msg, KfAck) and key == keys.ack(self.dev):
+            self._on_ack(msg)
+        elif isinstance(msg, MapDownlink) and key == keys.map_down(self.dev):
+            self._on_map(msg)
+        else:
+            self.stats.bad_messages += 1
+
+    def _on_ack(self, ack: KfAck) -> None:
+        with self._lock:
+            now = self.now()
+            for k in ack.kf_ids.tolist():
+                if k in self.acked:
+                    continue
+                self.acked.add(k)
+                self.stats.acks += 1
+                sent = self.in_flight.pop(k, None)
+                if sent is not None:
+                    start = max(sent[0], self._last_ack_t if self._last_ack_t is not None
+                                else sent[0])
+                    dt = now - start
+                    if dt > 1e-6:
+                        r = sent[1] / dt
+                        self._rate = r if self._rate is None else (
+                            self.alpha * r + (1 - self.alpha) * self._rate)
+            self._last_ack_t = now
+
+    def _on_map(self, m: MapDownlink) -> None:
+        with self._lock:
+            if m.version <= self.map_version and not (m.full and m.version != self.map_version):
+                self.stats.maps_rejected += 1
+                return
+            if m.base_version > self.map_version:   # a delta on a version we never merged
+                self.stats.maps_rejected += 1
+                self._heartbeat(self._now)
+                return
+            for k, T in zip(m.kf_ids.tolist(), m.T_w_c, strict=True):
+                self.edge_poses[k] = T
+                self._updates.append((k, T))
+                self.tel.emit("kf_event", self._now, {"kf_id": k, "event": "on_device"})
+            self.map_version = m.version
+            self.stats.maps_merged += 1
+            self._heartbeat(self._now)
+
+    def poll_map(self) -> list[tuple[int, np.ndarray]]:
+        """Optimised poses (kf_id, T_w_c) merged since the last call."""
+        with self._lock:
+            out, self._updates = self._updates, []
+            return out
+
+    def summary(self) -> dict[str, Any]:
+        """Counters for the run summary."""
+        with self._lock:
+            s = self.stats
+            return {"uploaded": len(self.acked), "keyframes": len(self._kfs),
+                    "in_flight": len(self.in_flight), "sent_msgs": s.sent_msgs,
+                    "sent_bytes": s.sent_bytes, "resent": s.resent, "acks": s.acks,
+                    "maps_merged": s.maps_merged, "map_version": self.map_version,
+                    "link_use": s.link_use(), "budget": self.budget,
+                    "rate_estimate_Bps": self._rate, "sizes": sorted(self._sizes.values())}
+
+    def close(self) -> None:
+        """Nothing to release here (the endpoint's owner closes it)."""
+        return None

@@ -1,0 +1,125 @@
+"""One device's global map on the edge: keyframes K_g,edge, loops, pose graph, map versions.
+
+A map version is a numbered set of keyframe pose changes: `new_version()` compares the current
+optimised poses with what the last version published and records every keyframe that is new or
+moved (> `move_m` metres or > `move_rad` radians) under the next version number. The device
+acks the version it merged; `changes_since(v)` is what it still lacks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slam.global_pose_graph import GlobalPoseGraph
+from slam.loop_closure import LoopCandidate, LoopDetector, verify_pnp
+from wire.schemas import KeyframeUpload
+
+
+@dataclass
+class MapParams:
+    """Loop detection and versioning parameters (distances m, angles rad)."""
+
+    loop_min_gap: int = 15        # ignore the last N inserted keyframes as loop candidates
+    loop_min_inliers: int = 30
+    loop_top: int = 3
+    move_m: float = 1e-3
+    move_rad: float = 1e-3
+    detect_loops: bool = True
+
+
+def _moved(a: np.ndarray, b: np.ndarray, m: float, rad: float) -> bool:
+    if np.linalg.norm(a[:3, 3] - b[:3, 3]) > m:
+        return True
+    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0))) > rad
+
+
+class DeviceMap:
+    """Global map of one device (see module doc). Not thread-safe: one owner thread."""
+
+    def __init__(self, device_id: str, params: MapParams | None = None):
+        self.device_id = device_id
+        self.p = params or MapParams()
+        self.kfs: dict[int, KeyframeUpload] = {}
+        self.graph = GlobalPoseGraph()
+        self.detector = LoopDetector()
+        self.loops: list[tuple[int, int]] = []
+        self.version = 0
+        self.changed_in: dict[int, int] = {}
+        self.published: dict[int, np.ndarray] = {}
+        self.acked_version = 0
+        self.last_seen = 0.0
+        self.last_sent_version = 0
+        self.last_sent_at = -1e18
+
+    def __contains__(self, kf_id: object) -> bool:
+        return kf_id in self.kfs
+
+    def insert(self, kf: KeyframeUpload, detect: bool = True) -> list[LoopCandidate]:
+        """Add a (new) keyframe; returns verified loops found for it (already added)."""
+        covis = {int(a): int(w) for a, w in kf.covis.tolist()}
+        self.kfs[kf.kf_id] = kf
+        self.graph.add_keyframe(kf.kf_id, kf.T_w_c, covis)
+        found: list[LoopCandidate] = []
+        if detect and self.p.detect_loops:
+            recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
+            exclude = recent | set(covis) | {kf.kf_id}
+            for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
+                lc = self._verify(cand, kf, votes)
+                if lc is not None:
+                    self.add_loop(lc.cand_id, lc.query_id, lc.T_cand_query)
+                    found.append(lc)
+                    break
+        self.detector.add(kf.kf_id, kf.descriptors)
+        return found
+
+    def _verify(self, cand_id: int, q: KeyframeUpload, votes: int) -> LoopCandidate | None:
+        c = self.kfs[cand_id]
+        idx, X = c.points_cam()
+        K = np.array([[q.fx, 0, q.cx], [0, q.fy, q.cy], [0, 0, 1.0]])
+        res = verify_pnp(q.keypoints, q.descriptors, c.descriptors, idx, X, K,
+                         min_inliers=self.p.loop_min_inliers)
+        if res is None:
+            return None
+        return LoopCandidate(cand_id, q.kf_id, res[0], res[1], votes)
+
+    def add_loop(self, a: int, b: int, T_a_b: np.ndarray) -> None:
+        """Add a loop constraint to the graph."""
+        self.graph.add_loop(a, b, T_a_b)
+        self.loops.append((a, b))
+
+    def optimise(self, n_iter: int = 1) -> None:
+        """Run iSAM2 on whatever was added."""
+        self.graph.update(n_iter)
+
+    def new_version(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """Bump the version if any keyframe is new or moved: (version, ids, poses) or None."""
+        if self.graph.pending():
+            self.graph.update()
+        poses = self.graph.poses()
+        ids = [k for k, T in poses.items() if k not in self.published
+               or _moved(T, self.published[k], self.p.move_m, self.p.move_rad)]
+        if not ids:
+            return None
+        self.version += 1
+        for k in ids:
+            self.published[k] = poses[k]
+            self.changed_in[k] = self.version
+        arr = np.array(ids, np.int64)
+        return self.version, arr, np.stack([poses[k] for k in ids])
+
+    def apply_version(self, version: int, ids: np.ndarray, poses: np.ndarray) -> None:
+        """Replay a stored version (restart): published poses and version numbers."""
+        for k, T in zip(ids.tolist(), poses, strict=True):
+            self.published[k] = T
+            self.changed_in[k] = version
+        self.version = max(self.version, version)
+
+    def changes_since(self, version: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, published poses) of keyframes changed after `version`."""
+        ids = [k for k, v in self.changed_in.items() if v > version]
+        if not ids:
+            return np.zeros(0, np.int64), np.zeros((0, 4, 4))
+        return np.array(ids, np.int64), np.stack([self.published[k] for k in ids])

@@ -1,0 +1,98 @@
+"""`--edge inproc`: the edge service in the same process, behind the trace-driven link model.
+
+Composes wire.inproc.InProcLink (uplink/downlink traces × share, base delay) + edge.EdgeService
+(clocked by the link's sequence time) + device.uploader.Uploader into one EdgeLink, so the
+device loop and sweeps run the full offload path without containers. (device and edge never
+import each other; this module is the meeting point.)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from device.uploader import CameraInfo, Uploader
+from edge.service import EdgeParams, EdgeService
+from edge.store import EdgeStore
+from wire.inproc import InProcLink
+from wire.telemetry import NullSink, TelemetrySink
+
+
+def load_link_traces(cfg: Any) -> tuple[Any, Any]:
+    """(up, down) traces of cfg.link, time-scaled and offset, looping."""
+    from traces import load_trace
+
+    lk = cfg.link
+    up = load_trace(lk.up_trace).scaled(time_scale=lk.time_scale, offset_s=lk.offset_s,
+                                        loop=True)
+    down = load_trace(lk.down_trace).scaled(time_scale=lk.time_scale, offset_s=lk.offset_s,
+                                            loop=True)
+    return up, down
+
+
+class InProcEdgeLink:
+    """EdgeLink running link + edge in-process; `tick(t)` advances everything to time t."""
+
+    def __init__(self, camera: CameraInfo, *, up: Any, down: Any | None = None,
+                 share: float = 1.0, delay_s: float = 0.02, window_s: float = 1.0,
+                 budget: str = "oracle", policy_name: str = "adaptslam",
+                 selection_cfg: Any = None, inertial: bool = False, device_id: str = "dev0",
+                 store_path: str | Path | None = None, edge_params: EdgeParams | None = None,
+                 telemetry: TelemetrySink | None = None,
+                 edge_telemetry: TelemetrySink | None = None, t0_s: float = 0.0):
+        self.link = InProcLink(up, down, share=share, delay_s=delay_s, t0_s=t0_s)
+        self.store = EdgeStore(store_path) if store_path else None
+        self.edge = EdgeService(self.link.edge, self.store, edge_params,
+                                edge_telemetry or NullSink(), clock=lambda: self.link.now)
+        self.edge.start()
+        self.uploader = Uploader(
+            self.link.device, camera, device_id=device_id, window_s=window_s, share=share,
+            budget=budget, policy_name=policy_name, selection_cfg=selection_cfg,
+            inertial=inertial, telemetry=telemetry, clock=lambda: self.link.now)
+
+    @classmethod
+    def from_config(cls, cfg: Any, camera: CameraInfo, telemetry: TelemetrySink | None = None,
+                    store_path: str | Path | None = None) -> InProcEdgeLink:
+        """From adaptslam.config.Config (link, upload, selection, run, zenoh sections)."""
+        up, down = load_link_traces(cfg)
+        return cls(camera, up=up, down=down, share=cfg.link.share,
+                   delay_s=cfg.link.delay_ms / 1e3, window_s=cfg.upload.window_s,
+                   budget=cfg.upload.budget, policy_name=cfg.upload.policy,
+                   selection_cfg=cfg.selection, inertial=cfg.run.mode == "stereo-inertial",
+                   device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry)
+
+    def on_keyframe(self, kf: Any, covis: Any = None) -> None:
+        """See device.uploader.Uploader.on_keyframe."""
+        self.uploader.on_keyframe(kf, covis)
+
+    def on_keyframe_removed(self, kf_id: int) -> None:
+        """See device.uploader.Uploader.on_keyframe_removed."""
+        self.uploader.on_keyframe_removed(kf_id)
+
+    def tick(self, seq_time_s: float) -> None:
+        """Deliver due messages, run the edge's periodic work, then the upload window."""
+        self.link.advance(seq_time_s)
+        self.edge.tick(seq_time_s)
+        self.uploader.tick(seq_time_s)
+
+    def poll_map(self) -> list[tuple[int, np.ndarray]]:
+        """Merged optimised poses since the last poll."""
+        return self.uploader.poll_map()
+
+    def drain(self, until_s: float, step_s: float = 0.1) -> None:
+        """Keep ticking (no new keyframes) until `until_s`, e.g. after the sequence ends."""
+        t = self.link.now
+        while t < until_s:
+            t = min(until_s, t + step_s)
+            self.tick(t)
+
+    def summary(self) -> dict[str, Any]:
+        """Uploader summary + edge counters."""
+        return {"uploader": self.uploader.summary(), "edge": self.edge.snapshot()}
+
+    def close(self) -> None:
+        """Close the store."""
+        if self.store is not None:
+            self.store.close()

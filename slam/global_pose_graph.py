@@ -1,0 +1,126 @@
+"""The edge's global pose graph: GTSAM Pose3 keyframe poses, optimised incrementally (iSAM2).
+
+Variables: one Pose3 per keyframe (T_w_c, world ← rectified left camera). Factors:
+- prior on the first keyframe (fixes the gauge) at its device estimate;
+- odometry/covisibility BetweenFactorPose3 from the device's own estimates,
+  T_a_b = T_w_a⁻¹ T_w_b, to each covisible keyframe already in the graph (weight w = shared map
+  points: σ scaled by sqrt(w_ref / w), w capped) and to the nearest earlier keyframe;
+- loop BetweenFactorPose3 from PnP verification, with a Huber robust kernel;
+- a weak prior (σ 10 m / 1 rad) on a keyframe that has no factor to the graph yet.
+`update(n_iter)` runs iSAM2; `poses()` returns the current estimate.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, np.float64))
+
+
+def _sigmas(rot_rad: float, trans_m: float) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot_rad] * 3 + [trans_m] * 3))
+
+
+class GlobalPoseGraph:
+    """Incremental pose graph over keyframe ids (see module doc)."""
+
+    def __init__(self, odo_rot_sigma: float = 0.01, odo_trans_sigma: float = 0.02,
+                 loop_rot_sigma: float = 0.02, loop_trans_sigma: float = 0.05,
+                 covis_ref: int = 50, max_links: int = 6):
+        self.odo = (odo_rot_sigma, odo_trans_sigma)
+        self.loop = (loop_rot_sigma, loop_trans_sigma)
+        self.covis_ref, self.max_links = covis_ref, max_links
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        self._isam = gtsam.ISAM2(params)
+        self._new = gtsam.NonlinearFactorGraph()
+        self._init = gtsam.Values()
+        self._device_T: dict[int, np.ndarray] = {}
+        self._est: dict[int, np.ndarray] = {}
+        self.n_loops = 0
+        self.n_factors = 0
+
+    def __contains__(self, kf_id: object) -> bool:
+        return kf_id in self._device_T
+
+    def __len__(self) -> int:
+        return len(self._device_T)
+
+    def ids(self) -> list[int]:
+        """Keyframe ids in insertion order."""
+        return list(self._device_T)
+
+    def add_keyframe(self, kf_id: int, T_w_c_device: np.ndarray,
+                     covis: dict[int, int] | None = None) -> None:
+        """Add a keyframe with its device pose estimate and covisibility {other id: points}."""
+        if kf_id in self._device_T:
+            return
+        T = np.asarray(T_w_c_device, np.float64)
+        links: dict[int, float] = {}
+        for other, w in sorted((covis or {}).items(), key=lambda x: -x[1]):
+            if other in self._device_T and w > 0 and len(links) < self.max_links:
+                links[int(other)] = float(w)
+        earlier = [k for k in self._device_T if k < kf_id]
+        if earlier:
+            nearest = max(earlier)
+            links.setdefault(nearest, float(self.covis_ref))
+        elif self._device_T:
+            links.setdefault(min(self._device_T), float(self.covis_ref) / 4)
+        if not self._device_T:
+            self._new.add(gtsam.PriorFactorPose3(kf_id, _pose3(T), _sigmas(1e-4, 1e-4)))
+            init = T
+        elif links:
+            ref = max(links, key=lambda k: links[k])
+            T_ref_k = np.linalg.inv(self._device_T[ref]) @ T
+            init = self._est.get(ref, self._device_T[ref]) @ T_ref_k
+        else:
+            init = T
+        for other, w in links.items():
+            T_o_k = np.linalg.inv(self._device_T[other]) @ T
+            scale = float(np.sqrt(self.covis_ref / min(max(w, 1.0), 4.0 * self.covis_ref)))
+            self._new.add(gtsam.BetweenFactorPose3(
+                other, kf_id, _pose3(T_o_k), _sigmas(self.odo[0] * scale, self.odo[1] * scale)))
+            self.n_factors += 1
+        if not links and self._device_T:
+            self._new.add(gtsam.PriorFactorPose3(kf_id, _pose3(T), _sigmas(1.0, 10.0)))
+        self._init.insert(kf_id, _pose3(init))
+        self._device_T[kf_id] = T
+        self._est[kf_id] = init
+
+    def add_loop(self, a: int, b: int, T_a_b: np.ndarray) -> None:
+        """Loop constraint between keyframes a and b (T_a_b = pose of b in a's frame)."""
+        if a not in self._device_T or b not in self._device_T:
+            raise KeyError(f"loop {a}-{b}: keyframe not in the graph")
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(1.345), _sigmas(*self.loop))
+        self._new.add(gtsam.BetweenFactorPose3(a, b, _pose3(T_a_b), noise))
+        self.n_loops += 1
+        self.n_factors += 1
+
+    def update(self, n_iter: int = 1) -> None:
+        """Feed new factors/values to iSAM2 and iterate `n_iter` times."""
+        self._isam.update(self._new, self._init)
+        self._new = gtsam.NonlinearFactorGraph()
+        self._init = gtsam.Values()
+        for _ in range(max(0, n_iter - 1)):
+            self._isam.update()
+        est = self._isam.calculateEstimate()
+        for k in self._device_T:
+            if est.exists(k):
+                self._est[k] = est.atPose3(k).matrix()
+
+    def pending(self) -> bool:
+        """True when factors were added since the last update()."""
+        return self._new.size() > 0 or self._init.size() > 0
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """Current estimate T_w_c per keyframe id (copies)."""
+        return {k: v.copy() for k, v in self._est.items()}
+
+    def device_pose(self, kf_id: int) -> np.ndarray:
+        """The pose the device uploaded for kf_id."""
+        return self._device_T[kf_id].copy()
