@@ -21,9 +21,12 @@ keyframes covisible with a local keyframe but not local themselves (any keyframe
 limited to the l_f with the largest total edge weight to the local set (ties: newest first),
 and reports `fixed_rule = "orbslam3-covisible"`.
 
-Candidates not connected to k: a keyframe with no path to k inside candidates ∪ {k} would
-make the reduced Laplacian singular; all policies restrict K_loc to that connected component
-(`local_component`). Anchors cannot connect them in Problem 3 (K_fixed = ∅ there).
+Candidates not connected to k: a keyframe with no path to k or an anchor would make the reduced
+Laplacian singular; all policies restrict K_loc to the connected component of k in the graph
+induced on candidates ∪ {k} ∪ anchor_pool (`local_component`). AdaptSLAM's Problem 3 has
+K_fixed = ∅, so its greedy only ever adds candidates adjacent to the growing K_loc ∪ {k};
+baselines may pick a keyframe reachable only through an anchor they then do not fix, which
+shows as `unc = None`.
 """
 
 from __future__ import annotations
@@ -122,9 +125,11 @@ def _unique(ids: list[int]) -> list[int]:
 
 
 # ---- shared rules -------------------------------------------------------------------------
-def local_component(graph: PoseGraph, new_kf: int, candidates: Sequence[int]) -> list[int]:
-    """Candidates connected to new_kf inside candidates ∪ {new_kf} (temporal order kept)."""
-    comp = graph.component([new_kf], candidates)
+def local_component(graph: PoseGraph, new_kf: int, candidates: Sequence[int],
+                    anchor_pool: Sequence[int] = ()) -> list[int]:
+    """Candidates in the connected component of new_kf within the graph induced on
+    candidates ∪ {new_kf} ∪ anchor_pool (paths may pass through anchors); order kept."""
+    comp = graph.component([new_kf], [*candidates, *anchor_pool])
     return [c for c in candidates if c in comp]
 
 

@@ -1,11 +1,14 @@
 """BruteForce baseline (paper §VIII): exhaustive search for Problems 1 and 2.
 
-Local (Problem 1, K_loc and K_fixed jointly): every K_loc of size min(l_loc, n) among the n
-candidates connected to k, and for each every K_fixed of size min(l_f, #adjacent anchors) among
-the anchor-pool keyframes adjacent to that K_loc. Only maximal sizes are enumerated: with all
-edge weights ≥ 1, log det Ĩ_loc grows when a connected keyframe or an anchor is added, so a
-maximal set is optimal (a smaller connected set can always be extended). Empty anchor pool →
-Problem 3 exhaustively, then the ORB-SLAM3 covisible fixed rule (base.py).
+Local (Problem 1, K_loc and K_fixed jointly): every K_loc with |K_loc| ≤ l_loc among the n
+candidates of the component of k (base.local_component), and for each every K_fixed of size
+min(l_f, #adjacent anchors) among the anchor-pool keyframes adjacent to that K_loc. Adding an
+anchor never lowers log det (it adds a PSD diagonal), so only maximal K_fixed are enumerated.
+K_loc sizes below min(l_loc, n) are enumerated too: a smaller K_loc can win when the remaining
+candidates only reach k through anchors that are not chosen. Empty anchor pool → Problem 3
+exhaustively (then only |K_loc| = min(l_loc, n): with weights ≥ 1 adding a keyframe adjacent
+to K_loc ∪ {k} raises log det and a smaller connected set can always be extended), followed by
+the ORB-SLAM3 covisible fixed rule (base.py).
 
 Upload (Problem 2): every subset of the reachable candidates (see adaptslam.upload_problem),
 the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins.
@@ -90,38 +93,40 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = local_component(graph, new_kf, cands)
+        comp = local_component(graph, new_kf, cands, pool if l_f > 0 else ())
         n = min(l_loc, len(comp))
         pool_set = set(pool)
         rel = sorted({nb for c in comp for nb in graph.neighbors(c) if nb in pool_set},
                      key=graph.order)
         nf = min(l_f, len(rel))
-        n_loc = math.comb(len(comp), n)
-        n_fix = math.comb(len(rel), nf) if pool else 1
-        self._check(n_loc * n_fix, f"Problem 1 (C({len(comp)},{n}) local × "
+        joint = bool(pool) and nf > 0
+        sizes = range(n, -1, -1) if joint else [n]
+        n_loc = sum(math.comb(len(comp), r) for r in sizes)
+        n_fix = math.comb(len(rel), nf) if joint else 1
+        self._check(n_loc * n_fix, f"Problem 1 (Σ_r≤{n} C({len(comp)},r) local × "
                                    f"C({len(rel)},{nf}) fixed)")
         W = graph.weight_matrix(comp)
         wa = graph.weight_to_set(comp, [new_kf])
         best_ld, best_loc, best_fix = -np.inf, (), ()
         count = 0
-        if pool and rel:
+        if joint:
             Wfr = np.array([[graph.weight(c, f) for f in rel] for c in comp]).reshape(
                 len(comp), len(rel))
-        for block in _chunks(itertools.combinations(range(len(comp)), n), n):
-            lds = batch_logdet(W, wa, block)
-            count += len(block)
-            if not pool or not rel:
+        blocks = (b for r in sizes
+                  for b in _chunks(itertools.combinations(range(len(comp)), r), r))
+        for block in blocks:
+            if not joint:
+                lds = batch_logdet(W, wa, block)
+                count += len(block)
                 i = int(np.argmax(lds))
                 if lds[i] > best_ld:
                     best_ld, best_loc, best_fix = float(lds[i]), tuple(block[i]), ()
                 continue
-            for row, ld in zip(block, lds, strict=True):
-                if not np.isfinite(ld):
-                    continue
+            for row in block:
                 adj = [j for j in range(len(rel)) if Wfr[row, j].any()]
                 k = min(l_f, len(adj))
                 combos = np.array(list(itertools.combinations(adj, k)), dtype=int).reshape(
-                    -1, k)
+                    max(1, math.comb(len(adj), k)), k)
                 extra = Wfr[row][:, combos].sum(axis=2).T          # (n_combos, n)
                 lds_f = batch_logdet(W, wa, np.tile(row, (len(combos), 1)), extra)
                 count += len(combos)

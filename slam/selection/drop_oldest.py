@@ -35,7 +35,7 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = sorted(local_component(graph, new_kf, cands), key=graph.order, reverse=True)
+        comp = sorted(local_component(graph, new_kf, cands, pool), key=graph.order, reverse=True)
         k_loc = comp[:l_loc]
         local = [new_kf, *k_loc]
         if not pool:

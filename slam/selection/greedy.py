@@ -60,6 +60,22 @@ def _gains(mode: ReuseMode, W: np.ndarray, wa: np.ndarray, states: list[_State],
     return fn(Bs, st, a, w)
 
 
+SMALL_M = 48   # free-set size up to which child inverses are recomputed in one batched call
+
+
+def _child_inverses(W: np.ndarray, wa: np.ndarray, parents: list[_State],
+                    frees: np.ndarray, a: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
+    """Ĩ(free)⁻¹ of each child (frees (h, m+1)). Small m: one batched inverse of the freshly
+    built matrices (exact, no drift); large m: Woodbury + bordering from the parent's B."""
+    if frees.shape[1] <= SMALL_M:
+        Wb = W[frees[:, :, None], frees[:, None, :]]
+        M = -Wb
+        d = np.arange(frees.shape[1])
+        M[:, d, d] = Wb.sum(axis=2) + wa[frees]
+        return list(np.linalg.inv(M))
+    return [grow_inverse(p.B, a[i], float(w[i])) for i, p in enumerate(parents)]
+
+
 def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = None,
          costs: np.ndarray | None = None, budget: float | None = None, H: int = 5,
          l_thr: int = 30, mode: ReuseMode = "exact") -> GrowResult:
@@ -69,6 +85,7 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     U = W.shape[0]
     base = np.arange(n_base)
     cand_all = np.arange(n_base, U)
+    C = cand_all.size
     budgeted = costs is not None
     if budgeted and budget is None:
         raise ValueError("grow: costs given without a budget")
@@ -81,35 +98,34 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     finished: list[_State] = []
     best_single: tuple[float, int] | None = None
     n_evals = 0
+    has_edge = (W[:, n_base:] > 0).any(axis=0) | (wa[n_base:] > 0)   # per candidate
     while active:
         n_chosen = len(active[0].chosen)
-        if (max_add is not None and n_chosen >= max_add) or cand_all.size == 0:
+        if (max_add is not None and n_chosen >= max_add) or C == 0:
             finished += active
             break
         h = H if n_chosen <= l_thr else 1
+        nA = len(active)
         F = np.stack([s.free for s in active])                       # (A, m)
-        st, cand = np.divmod(np.arange(len(active) * cand_all.size), cand_all.size)
-        cand = cand_all[cand]
-        in_state = np.zeros((len(active), U), dtype=bool)
-        for j, s in enumerate(active):
-            in_state[j, list(s.chosen)] = True
-        ok = ~in_state[st, cand]
+        st = np.repeat(np.arange(nA), C)
+        cand = np.tile(cand_all, nA)
+        in_state = np.zeros((nA, U), dtype=bool)
+        in_state[np.arange(nA)[:, None], F] = True
+        ok = ~in_state[st, cand] & has_edge[cand - n_base]
         if budgeted:
             room = budget - np.array([s.cost for s in active])
             ok &= costs[cand] <= room[st] + 1e-9
-        a_full = W[cand[:, None], F[st]] if F.shape[1] else np.zeros((cand.size, 0))
-        w_full = wa[cand]
-        ok &= (w_full > 0) | (a_full > 0).any(axis=1)
-        if not ok.any():
+        st, cand = st[ok], cand[ok]
+        a = W[cand[:, None], F[st]]
+        w = wa[cand]
+        ok = (w > 0) | (a > 0).any(axis=1)
+        if not ok.all():
+            st, cand, a, w = st[ok], cand[ok], a[ok], w[ok]
+        if st.size == 0:
             finished += active
             break
-        st, cand, a, w = st[ok], cand[ok], a_full[ok], w_full[ok]
         gains = _gains(mode, W, wa, active, st, cand, a, w)
         n_evals += gains.size
-        if mode == "approx":   # the approximation only ranks; states keep exact values
-            keep = np.isfinite(gains)
-            if not keep.any():
-                gains = _gains("exact", W, wa, active, st, cand, a, w)
         key = gains / costs[cand] if budgeted else gains
         if budgeted and n_chosen == 0:
             g_ex = gains if mode != "approx" else _gains("exact", W, wa, active, st, cand,
@@ -117,32 +133,34 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
             i = int(np.argmax(g_ex))
             best_single = (active[0].logdet + float(g_ex[i]), int(cand[i]))
         order = np.argsort(-key, kind="stable")
-        children: list[_State] = []
+        picked: list[int] = []
         seen: set[frozenset[int]] = set()
-        extended: set[int] = set()
         for i in order.tolist():
-            if len(children) >= h or not np.isfinite(key[i]):
+            if len(picked) >= h or not np.isfinite(key[i]):
                 break
-            j, n = int(st[i]), int(cand[i])
-            members = frozenset((*active[j].chosen, n))
-            if members in seen:
-                continue
-            seen.add(members)
-            extended.add(j)
-            g = float(gains[i])
-            if mode == "approx":
-                g = float(exact_gains(active[j].B[None], np.zeros(1, dtype=int),
-                                      a[i:i + 1], w[i:i + 1])[0])
-            parent = active[j]
-            children.append(_State(
-                free=np.append(parent.free, n), chosen=(*parent.chosen, n),
-                B=grow_inverse(parent.B, a[i], float(w[i])), logdet=parent.logdet + g,
-                cost=parent.cost + (float(costs[n]) if budgeted else 0.0)))
-        finished += [s for j, s in enumerate(active) if j not in extended and budgeted]
-        if not children:
+            members = frozenset((*active[st[i]].chosen, int(cand[i])))
+            if members not in seen:
+                seen.add(members)
+                picked.append(i)
+        if not picked:
             finished += active
             break
-        active = children
+        pk = np.array(picked)
+        g = gains[pk]
+        if mode == "approx":   # the approximation only ranks; states keep exact values
+            g = exact_gains(np.stack([active[j].B for j in st[pk]]), np.arange(pk.size),
+                            a[pk], w[pk])
+        parents = [active[j] for j in st[pk].tolist()]
+        frees = np.column_stack([F[st[pk]], cand[pk]])
+        invs = _child_inverses(W, wa, parents, frees, a[pk], w[pk])
+        extended = set(st[pk].tolist())
+        if budgeted:   # every reached feasible set is a valid answer
+            finished += [s for j, s in enumerate(active) if j not in extended]
+        active = [
+            _State(free=frees[c], chosen=(*p.chosen, int(cand[i])), B=invs[c],
+                   logdet=p.logdet + float(g[c]),
+                   cost=p.cost + (float(costs[cand[i]]) if budgeted else 0.0))
+            for c, (i, p) in enumerate(zip(picked, parents, strict=True))]
     pool = finished or active
     best = max(pool, key=lambda s: s.logdet)
     chosen, ld = list(best.chosen), best.logdet

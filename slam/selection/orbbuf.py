@@ -75,7 +75,7 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = local_component(graph, new_kf, cands)
+        comp = local_component(graph, new_kf, cands, pool)
         chain = sorted([new_kf, *comp], key=graph.order)
         kept = buffer_reduce(graph, chain, {new_kf}, lambda s: len(s) <= l_loc + 1)
         k_loc = [kf for kf in kept if kf != new_kf]

@@ -39,7 +39,7 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = local_component(graph, new_kf, cands)
+        comp = local_component(graph, new_kf, cands, pool)
         n = min(l_loc, len(comp))
         k_loc = [comp[i] for i in sorted(self.rng.choice(len(comp), n, replace=False))]
         local = [new_kf, *k_loc]

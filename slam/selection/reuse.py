@@ -41,6 +41,8 @@ def _gather(Bs: np.ndarray, st: np.ndarray, a: np.ndarray
     smax = int(nz.sum(axis=1).max()) if a.shape[1] else 0
     if smax == 0:
         return np.zeros((a.shape[0], 0)), np.zeros((a.shape[0], 0, 0)), 0
+    if smax * 4 >= a.shape[1] * 3:     # dense supports: gathering would not pay off
+        return a, Bs[st], a.shape[1]
     order = np.argsort(~nz, axis=1, kind="stable")[:, :smax]
     aS = np.take_along_axis(a, order, axis=1)
     BSS = Bs[st[:, None, None], order[:, :, None], order[:, None, :]]
