@@ -151,9 +151,11 @@ class Collector:
         res["out_dir"] = str(out)
         res["device_id"] = device_id
         self.results.append(res)
-        with self._lock:                   # drop that run's records
+        with self._lock:                   # forget that run; drop records nobody needs
             self._start_index.pop(device_id, None)
             self._start_payload.pop(device_id, None)
+            if not self._start_index:
+                self._records.clear()
         return res
 
     def wait_runs(self, n: int, timeout_s: float | None = None) -> list[dict[str, Any]]:

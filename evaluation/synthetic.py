@@ -79,6 +79,10 @@ def synthetic_telemetry(gt: PoseArrays, duration_s: float = 120.0, rate_hz: floa
                      hops[0] + hops[1])
                 emit("device", "kf_event", ts, {"kf_id": kf_id, "event": "on_device"},
                      sum(hops))
+                if kf_id % 3 == 0:     # merged back from the edge map: an anchor candidate
+                    emit("device", "keyframe", ts, {"kf_id": kf_id, "t_s": float(ts),
+                                                    "role": "anchor",
+                                                    "T_w_b": _T(p, gt.q_wxyz[j])}, sum(hops))
                 for s, h in zip(("link_transfer", "edge_optimisation", "downlink"), hops,
                                 strict=True):
                     emit("edge" if s == "edge_optimisation" else "device", "latency", ts,

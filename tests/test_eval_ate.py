@@ -141,3 +141,18 @@ def test_tum_round_trip_and_bad_line(gt: PoseArrays, tmp_path: Path) -> None:
     (tmp_path / "bad.txt").write_text("1 2 3 4 5 6 7 1\n1 2 3\n")
     with pytest.raises(ValueError, match=r"bad.txt:2"):
         read_tum(tmp_path / "bad.txt")
+
+
+def test_rot_to_quat_matches_scipy_and_round_trips() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from evaluation.ate import quat_to_rot, rot_to_quat
+
+    R = Rotation.random(500, random_state=3).as_matrix()
+    R = np.concatenate([R, np.eye(3)[None], np.diag([1.0, -1, -1])[None],
+                        np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
+    q = rot_to_quat(R)
+    assert np.abs(quat_to_rot(q) - R).max() < 1e-12
+    ref = Rotation.from_matrix(R).as_quat()[:, [3, 0, 1, 2]]
+    ref[ref[:, 0] < 0] *= -1
+    assert np.minimum(np.abs(q - ref).max(1), np.abs(q + ref).max(1)).max() < 1e-12
