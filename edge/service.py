@@ -54,12 +54,14 @@ class EdgeParams:
 
 
 class EdgeService:
-    """See module doc. `store` None = in-memory only (no restart recovery)."""
+    """See module doc. `store` None = an in-memory SQLite store (no restart recovery, but a
+    device freed after a timeout is still reloaded when it comes back)."""
 
     def __init__(self, endpoint: Endpoint, store: EdgeStore | None,
                  params: EdgeParams | None = None, telemetry: TelemetrySink | None = None,
                  clock: Callable[[], float] = time.monotonic, log_every: int = 1000):
-        self.ep, self.store = endpoint, store
+        self.ep = endpoint
+        self.store = store if store is not None else EdgeStore(":memory:")
         self.p = params or EdgeParams()
         self.tel = telemetry or NullSink()
         self.clock = clock
@@ -85,6 +87,12 @@ class EdgeService:
 
     def handle(self, key: str, data: bytes) -> None:
         """Process one incoming message (never raises)."""
+        try:
+            self._handle(key, data)
+        finally:
+            self._publish_snapshot()
+
+    def _handle(self, key: str, data: bytes) -> None:
         self.counters["rx_msgs"] += 1
         self.counters["rx_bytes"] += len(data)
         try:
@@ -106,7 +114,6 @@ class EdgeService:
         except Exception as e:   # a bug in processing must not stop the service
             self.counters["handler_errors"] += 1
             log.exception("handling %s failed: %s", key, e)
-        self._publish_snapshot()
         return None
 
     def _device(self, dev: str) -> DeviceMap:
@@ -120,8 +127,6 @@ class EdgeService:
     def _load(self, dev: str) -> DeviceMap:
         """A device's map from the store (empty if none): keyframes, loops, versions."""
         m = DeviceMap(dev, self.p.map)
-        if self.store is None:
-            return m
         msgs = self.store.keyframes(dev)
         for b in msgs:
             kf = decode(b, KeyframeUpload)
@@ -145,16 +150,14 @@ class EdgeService:
         if kf.kf_id in m:
             self.counters["duplicates"] += 1
         else:
-            if self.store is not None:
-                self.store.add_keyframe(kf.device_id, kf.kf_id, raw)   # durable before ack
+            self.store.add_keyframe(kf.device_id, kf.kf_id, raw)   # durable before ack
             t0 = time.perf_counter()
             loops = m.insert(kf)
             self.counters["stored"] += 1
             self.tel.emit("kf_event", now, {"kf_id": kf.kf_id, "event": "received"})
             for lc in loops:
-                if self.store is not None:
-                    self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,
-                                        lc.T_cand_query, lc.inliers)
+                self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,
+                                    lc.T_cand_query, lc.inliers)
                 self.counters["loops"] += 1
                 log.info("device %s: loop %d-%d (%d inliers)", kf.device_id, lc.cand_id,
                          lc.query_id, lc.inliers)
@@ -207,8 +210,7 @@ class EdgeService:
         if new is None:
             return
         v, ids, poses = new
-        if self.store is not None:
-            self.store.add_version(m.device_id, v, ids, poses)   # durable before sending
+        self.store.add_version(m.device_id, v, ids, poses)   # durable before sending
         self.counters["versions"] += 1
         for k in ids.tolist():
             self.tel.emit("kf_event", now, {"kf_id": k, "event": "in_map"})

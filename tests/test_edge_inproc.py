@@ -1,0 +1,149 @@
+"""The offload loop in one process: uploader → trace link → edge service → acks/maps back.
+
+Real keyframes (ORB + stereo depth on euroc-micro), real GTSAM, real SQLite; the link model
+applies the trace in sequence time, so a 30 s outage costs no wall time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from edge_helpers import micro_camera, micro_keyframes, upload_messages
+
+from edge.service import EdgeParams, EdgeService
+from edge.store import EdgeStore
+from experiments.inproc_edge import InProcEdgeLink
+from traces import Trace
+from wire import keys
+from wire.codec import pack
+from wire.inproc import InProcLink
+from wire.schemas import encode
+
+
+def _const(mbps: float, dur: float = 1000.0) -> Trace:
+    return Trace(np.array([dur]), np.array([mbps * 1e6]), loop=True)
+
+
+def _play(link: InProcEdgeLink, kfs, dt_kf: float = 0.25, tail_s: float = 15.0) -> float:
+    t = link.link.now
+    for k in kfs:
+        link.on_keyframe(k)
+        for _ in range(5):
+            t += dt_kf / 5
+            link.tick(t)
+    link.drain(t + tail_s)
+    return t
+
+
+def _assert_complete(link: InProcEdgeLink, n: int, restarted: bool = False) -> None:
+    up = link.uploader
+    assert sorted(up.acked) == list(range(n))                 # zero lost
+    snap = link.edge.snapshot()
+    dev = snap["devices"]["dev0"]
+    assert dev["n_kf"] == n                                   # applied exactly once each
+    assert sorted(link.edge.store.keyframe_ids("dev0")) == list(range(n))
+    if not restarted:
+        assert snap["stored"] == n
+    assert snap["rejected"] == 0 and snap["handler_errors"] == 0
+    assert up.map_version == dev["version"] and set(up.edge_poses) == set(range(n))
+
+
+@pytest.mark.parametrize("budget", ["oracle", "estimated"])
+def test_loop_uploads_everything_and_merges_maps(budget: str) -> None:
+    kfs = micro_keyframes()
+    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, budget=budget)
+    _play(link, kfs)
+    _assert_complete(link, len(kfs))
+    if budget == "oracle":                                    # binding budget → ≥ 90 % use
+        use = link.uploader.stats.link_use()
+        assert use is not None and use >= 0.9, use
+    else:
+        r = link.uploader.summary()["rate_estimate_Bps"]
+        assert r is not None and 0.3 * 62_500 < r <= 62_500 * 1.01
+
+
+@pytest.mark.parametrize("outage_s", [4.0, 30.0])
+def test_outage_then_recovery_loses_nothing(outage_s: float) -> None:
+    # 2 s of link, an outage, then link again (foot3-like 4 s and a 30 s one)
+    tr = Trace(np.array([2.0, outage_s, 1000.0]), np.array([2e6, 0.0, 2e6]))
+    kfs = micro_keyframes()
+    link = InProcEdgeLink(micro_camera(), up=tr, down=tr, share=0.5, budget="oracle")
+    t = _play(link, kfs, tail_s=0.0)
+    assert t < 2.0 + outage_s                                  # still inside the outage
+    stalled = len(link.uploader.acked)
+    assert stalled < len(kfs)
+    link.drain(2.0 + outage_s + 20.0)
+    _assert_complete(link, len(kfs))
+    assert link.edge.snapshot()["duplicates"] >= 0
+
+
+def test_estimated_budget_recovers_after_outage() -> None:
+    tr = Trace(np.array([2.0, 30.0, 1000.0]), np.array([2e6, 0.0, 2e6]))
+    link = InProcEdgeLink(micro_camera(), up=tr, down=tr, share=0.5, budget="estimated")
+    _play(link, micro_keyframes(), tail_s=0.0)
+    link.drain(60.0)
+    _assert_complete(link, len(micro_keyframes()))
+
+
+def test_store_restart_resumes_map_and_device_resyncs(tmp_path) -> None:
+    kfs = micro_keyframes()
+    store = tmp_path / "edge.sqlite"
+    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, store_path=store)
+    half = len(kfs) // 2
+    _play(link, kfs[:half], tail_s=5.0)
+    version_before = link.edge.snapshot()["devices"]["dev0"]["version"]
+    poses_before = link.edge.maps["dev0"].graph.poses()
+    # "kill" the edge: a new service on the same store, same link, same device
+    link.store.close()
+    link.store = EdgeStore(store)
+    link.edge = EdgeService(link.link.edge, link.store, None, clock=lambda: link.link.now)
+    link.link.edge._subs.clear()
+    link.edge.start()
+    _play(link, kfs[half:], tail_s=10.0)
+    snap = link.edge.snapshot()
+    assert snap["devices_loaded"] == 1 and snap["devices"]["dev0"]["version"] >= version_before
+    m = link.edge.maps["dev0"]
+    for k, T in poses_before.items():   # reloaded poses equal the pre-restart ones (≤ 1 cm)
+        assert np.linalg.norm(m.graph.poses()[k][:3, 3] - T[:3, 3]) < 0.01
+    _assert_complete(link, len(kfs), restarted=True)
+
+
+def test_malformed_flood_is_counted_and_service_keeps_serving() -> None:
+    rng = np.random.default_rng(0)
+    tr = _const(1000)
+    link = InProcLink(tr, tr, delay_s=0.0, max_queue_bytes=1 << 31)
+    svc = EdgeService(link.edge, None, clock=lambda: link.now)
+    svc.start()
+    msg = upload_messages()[0]
+    good = encode(msg)
+    wrong_type = msg.to_obj()
+    wrong_type["kf_id"] = "seven"
+    kinds = [lambda: rng.bytes(int(rng.integers(0, 300))),            # random bytes
+             lambda: good[: int(rng.integers(0, len(good)))],         # truncated
+             lambda: good.replace(b"\xa1v\x01", b"\xa1v\x07"),        # wrong version
+             lambda: pack(wrong_type),                                # wrong types
+             lambda: b"\x82\xa1v\x01\xa1t\xc6\xff\xff\xff\xf0"]          # huge length
+    for i in range(2000):
+        bad = kinds[i % len(kinds)]()
+        link.device.send(keys.kf_up("dev0") if i % 2 else keys.map_ack("dev0"), bad)
+    link.device.send(keys.kf_up("other"), good)                  # key ≠ message device id
+    link.advance(1.0)
+    c = svc.snapshot()
+    assert c["rejected"] == 2001 and c["stored"] == 0 and c["handler_errors"] == 0
+    assert c["rejected_version"] > 0 and c["rejected_key"] == 1
+    acks: list[bytes] = []
+    link.device.subscribe(keys.ack("dev0"), lambda k, d: acks.append(d))
+    link.device.send(keys.kf_up("dev0"), good)
+    link.advance(2.0)
+    assert len(acks) == 1 and svc.snapshot()["stored"] == 1
+
+
+def test_silent_device_is_freed() -> None:
+    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05,
+                          edge_params=EdgeParams(device_timeout_s=5.0))
+    _play(link, micro_keyframes()[:4], tail_s=3.0)
+    assert "dev0" in link.edge.maps
+    t = link.link.now
+    link.link.advance(t + 6.0)          # the device stops ticking: no heartbeats any more
+    link.edge.tick(t + 6.0)
+    assert "dev0" not in link.edge.maps and link.edge.snapshot()["devices_freed"] == 1
