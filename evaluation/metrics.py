@@ -147,44 +147,84 @@ def latency_by_stage(records: Iterable[Record]) -> dict[str, dict[str, float]]:
     return out
 
 
-def series(records: Iterable[Record], kind: str, value_key: str,
-           **match: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(seq_time_s, value) arrays of `kind` records whose payload matches `match`, sorted."""
+def _t(r: Record, clock: str) -> float:
+    return float(r.wall_time_s if clock == "wall" else r.seq_time_s)
+
+
+def preferred_role(records: Iterable[Record], kind: str, direction: str) -> str | None:
+    """Which sender to trust for link `kind` ("bytes"/"capacity") in `direction`: netem (what
+    the link carried / applied) when it reports, else device for up and edge for down."""
+    roles = {r.role for r in of_kind(records, kind) if r.payload.get("direction") == direction}
+    for role in ("netem", "device" if direction == "up" else "edge", "device", "edge"):
+        if role in roles:
+            return role
+    return None
+
+
+def series(records: Iterable[Record], kind: str, value_key: str, clock: str = "wall",
+           role: str | None = None, **match: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(time, value) arrays of `kind` records (of `role` if given) whose payload matches
+    `match`, sorted. clock "wall" = senders' Unix time (comparable across senders on one
+    host), "seq" = senders' sequence time."""
     pts = []
-    for r in of_kind(records, kind):
+    for r in of_kind(records, kind, role):
         if all(r.payload.get(k) == v for k, v in match.items()):
             v = _num(r.payload.get(value_key))
             if v is not None:
-                pts.append((float(r.seq_time_s), v))
+                pts.append((_t(r, clock), v))
     pts.sort()
     a = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
     return a[:, 0], a[:, 1]
 
 
-def throughput_series(records: Iterable[Record], direction: str
+def capacity_series(records: Sequence[Record], direction: str, clock: str = "wall"
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(time, bit/s) of the capacity applied in `direction`, from the preferred sender."""
+    role = preferred_role(records, "capacity", direction)
+    return series(records, "capacity", "bps", clock, role=role, direction=direction)
+
+
+def throughput_series(records: Sequence[Record], direction: str, clock: str = "wall",
+                      role: str | None = None, bin_s: float = 1.0
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s, bytes per window, bit/s) of kind "bytes" in `direction` (up|down)."""
-    recs = [r for r in of_kind(records, "bytes") if r.payload.get("direction") == direction]
-    pts = []
-    for r in recs:
+    """(time, bytes per window, bit/s) of kind "bytes" in `direction` (up|down) from `role`
+    (default: `preferred_role`). Per-message records (window_s 0) are summed in `bin_s` bins."""
+    role = role or preferred_role(records, "bytes", direction)
+    pts: list[tuple[float, float, float]] = []
+    events: list[tuple[float, float]] = []
+    for r in of_kind(records, "bytes", role):
+        if r.payload.get("direction") != direction:
+            continue
         b, w = _num(r.payload.get("bytes")), _num(r.payload.get("window_s"))
-        if b is not None and w is not None and w > 0:
-            pts.append((float(r.seq_time_s), b, 8.0 * b / w))
+        if b is None:
+            continue
+        if w is not None and w > 0:
+            pts.append((_t(r, clock), b, 8.0 * b / w))
+        else:
+            events.append((_t(r, clock), b))
+    if events and not pts:
+        t = np.array([e[0] for e in events])
+        b = np.array([e[1] for e in events])
+        k = np.floor((t - t.min()) / bin_s).astype(np.int64)
+        sums = np.bincount(k, weights=b)
+        tb = t.min() + bin_s * np.arange(sums.size)
+        pts = [(float(tt), float(bb), 8.0 * float(bb) / bin_s) for tt, bb in zip(tb, sums,
+                                                                              strict=True)]
     pts.sort()
     a = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     return a[:, 0], a[:, 1], a[:, 2]
 
 
 def budget_use(records: Sequence[Record]) -> dict[str, float]:
-    """Uplink bytes vs budget D per window. Each "budget" record is matched to the "bytes" up
-    record of the same device nearest in sequence time (within half a window)."""
+    """Uplink bytes vs budget D per window (device records). Each "budget" record is matched to
+    the device's "bytes" up record nearest in sequence time (within half a window)."""
     up: dict[str, list[tuple[float, float]]] = defaultdict(list)
-    for r in of_kind(records, "bytes"):
+    for r in of_kind(records, "bytes", role="device"):
         b = _num(r.payload.get("bytes"))
         if r.payload.get("direction") == "up" and b is not None:
             up[r.device_id].append((float(r.seq_time_s), b))
     used, budget = [], []
-    for r in of_kind(records, "budget"):
+    for r in of_kind(records, "budget", role="device"):
         d, w = _num(r.payload.get("D_bytes")), _num(r.payload.get("window_s"))
         cands = up.get(r.device_id)
         if d is None or w is None or not cands:
@@ -291,7 +331,7 @@ def run_metrics(records: Sequence[Record], ate: dict[str, Any] | None = None
             m[f"bytes_{direction}_total"] = (float(b.sum()), "B")
             m[f"bytes_{direction}_per_window_mean"] = (float(b.mean()), "B")
             m[f"throughput_{direction}_mean"] = (float(bps.mean()), "bit/s")
-        tc, cap = series(records, "capacity", "bps", direction=direction)
+        tc, cap = capacity_series(records, direction)
         if tc.size:
             m[f"capacity_{direction}_mean"] = (float(cap.mean()), "bit/s")
     bu = budget_use(records)

@@ -89,8 +89,9 @@ def plot_latency_stages(path: Path, stats: Mapping[str, Mapping[str, float]]) ->
 
 
 def plot_link(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> Path:
-    """Link capacity vs use over time: series keys capacity_up, throughput_up, capacity_down,
-    throughput_down (bit/s), budget_D, used_up (bytes/window); missing ones are skipped."""
+    """Link capacity vs use over (wall) time: series keys capacity_up, throughput_up,
+    capacity_down, throughput_down (bit/s), budget_D, used_up (bytes/window); missing ones
+    are skipped."""
     plt = _plt()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     t0 = min((float(t[0]) for t, _ in series.values() if len(t)), default=0.0)
@@ -109,7 +110,7 @@ def plot_link(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]]) -
         if len(t):
             ax.step(t - t0, v / 1e3, where="post", lw=1.2, label=label)
     ax.set_ylabel("per window [kB]")
-    ax.set_xlabel("sequence time [s]")
+    ax.set_xlabel("time since run start [s] (senders' wall clocks)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper right")
     return _save(fig, path)

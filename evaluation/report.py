@@ -196,14 +196,16 @@ def _status(meta: dict[str, Any], inp: RunInputs) -> str:
 
 
 def _link_series(records: list[Any]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Wall-time series for the link plot (capacity and throughput from the preferred sender,
+    budget D and uploaded bytes per window from the device)."""
     s: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for d in ("up", "down"):
-        s[f"capacity_{d}"] = mt.series(records, "capacity", "bps", direction=d)
-        t, b, bps = mt.throughput_series(records, d)
+        s[f"capacity_{d}"] = mt.capacity_series(records, d)
+        t, _, bps = mt.throughput_series(records, d)
         s[f"throughput_{d}"] = (t, bps)
-        if d == "up":
-            s["used_up"] = (t, b)
-    s["budget_D"] = mt.series(records, "budget", "D_bytes")
+    t, b, _ = mt.throughput_series(records, "up", role="device")
+    s["used_up"] = (t, b)
+    s["budget_D"] = mt.series(records, "budget", "D_bytes", role="device")
     return s
 
 

@@ -10,7 +10,8 @@ Entity layout (names the blueprint and the tests use, see `BLUEPRINT_ENTITIES`):
     world/map_points               Points3D, decimated map points (when given)
     camera/image                   Image, current left camera image (throttled, 2x downscaled)
     link/<up|down>/capacity        Scalars bit/s (netem capacity applied)
-    link/<up|down>/throughput      Scalars bit/s (bytes per window x 8 / window)
+    link/<up|down>/throughput      Scalars bit/s, application bytes (device up, edge down)
+    link/<up|down>/wire_throughput Scalars bit/s, bytes netem measured on the shaped link
     budget/D, budget/used          Scalars bytes per upload window
     latency/<stage>                Scalars ms
     ate/rmse                       Scalars m, ATE (SE(3)-aligned) of the estimate so far
@@ -113,6 +114,7 @@ class RunRecorder:
         # batched mode (offline replays): scalars/transforms collected, sent as columns
         self._batch = False
         self._cols: dict[str, tuple[list[int], list[float], list[Any]]] = {}
+        self._acc: dict[str, list[float]] = {}    # per-message byte counters: [t0, bytes]
         self._static_series()
 
     # -- time and throttling -------------------------------------------------------------
@@ -173,6 +175,8 @@ class RunRecorder:
                                                               widths=2.0), static=True)
             self.rec.log(f"link/{d}/throughput", rr.SeriesLines(names=f"throughput {d}"),
                          static=True)
+            self.rec.log(f"link/{d}/wire_throughput",
+                         rr.SeriesLines(names=f"on the wire {d} (netem)"), static=True)
         self.rec.log("budget/D", rr.SeriesLines(names="budget D", widths=2.0), static=True)
         self.rec.log("budget/used", rr.SeriesLines(names="uploaded"), static=True)
         self.rec.log("ate/rmse", rr.SeriesLines(names="ATE RMSE so far"), static=True)
@@ -284,17 +288,31 @@ class RunRecorder:
             self._scalar(f"latency/{_safe(p['stage'])}", float(p["ms"]))
         elif kind == "capacity":
             self._scalar(f"link/{_safe(p['direction'])}/capacity", float(p["bps"]))
-        elif kind == "bytes" and float(p["window_s"]) > 0:
-            bps = 8.0 * float(p["bytes"]) / float(p["window_s"])
-            self._scalar(f"link/{_safe(p['direction'])}/throughput", bps)
-            if p["direction"] == "up":
-                self._scalar("budget/used", float(p["bytes"]))
+        elif kind == "bytes":
+            self._bytes(r.role, _safe(p["direction"]), float(p["bytes"]),
+                        float(p["window_s"]), float(r.wall_time_s))
         elif kind == "budget":
             self._scalar("budget/D", float(p["D_bytes"]))
         elif kind == "fault":
             self.rec.log("events/faults", rr.TextLog(f"{r.role}: {p['what']}"))
         elif kind == "run":
             self.rec.log("events/run", rr.TextLog(f"run {p.get('event')}"))
+
+    def _bytes(self, role: str, direction: str, n_bytes: float, window_s: float,
+               wall: float) -> None:
+        """Application bytes (device/edge) → link/<d>/throughput; netem's measured bytes →
+        link/<d>/wire_throughput. Per-message records (window 0) are summed per second."""
+        entity = f"link/{direction}/{'wire_throughput' if role == 'netem' else 'throughput'}"
+        if window_s > 0:
+            self._scalar(entity, 8.0 * n_bytes / window_s)
+            if direction == "up" and role == "device":
+                self._scalar("budget/used", n_bytes)
+            return
+        acc = self._acc.setdefault(entity, [wall, 0.0])
+        if wall - acc[0] >= 1.0:
+            self._scalar(entity, 8.0 * acc[1] / (wall - acc[0]))
+            acc[0], acc[1] = wall, 0.0
+        acc[1] += n_bytes
 
     def log_records(self, records: Iterable[Any], batched: bool = True,
                     on_pose: Any = None) -> int:
