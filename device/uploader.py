@@ -38,6 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from wire import keys
+from wire.imu import GTSAM_TO_PHI_V_P, compose
 from wire.schemas import (
     ImuDelta,
     KeyframeUpload,
@@ -90,6 +91,7 @@ def imu_delta_of(kf: Any) -> ImuDelta | None:
         return None
     try:
         cov = np.asarray(pim.preintMeasCov(), np.float64)[:9, :9]
+        cov = cov[np.ix_(GTSAM_TO_PHI_V_P, GTSAM_TO_PHI_V_P)]   # GTSAM: [rot, pos, vel]
         b = pim.biasHat()
         return ImuDelta(int(prev), float(pim.deltaTij()), np.asarray(pim.deltaRij().matrix()),
                         np.asarray(pim.deltaVij(), float), np.asarray(pim.deltaPij(), float),
@@ -100,9 +102,10 @@ def imu_delta_of(kf: Any) -> ImuDelta | None:
         return None
 
 
-def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_id: str
-                     ) -> KeyframeUpload:
-    """KeyframeUpload for a slam.map.KeyFrame (current pose, covisibility, IMU delta)."""
+def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_id: str,
+                     imu: ImuDelta | bool | None = True) -> KeyframeUpload:
+    """KeyframeUpload for a slam.map.KeyFrame (current pose, covisibility); imu: an ImuDelta,
+    None for none, True = the keyframe's own preintegration (to the previous device keyframe)."""
     cov = np.array(sorted((int(a), int(w)) for a, w in covis.items() if w > 0),
                    np.int64).reshape(-1, 2)
     return KeyframeUpload(
@@ -110,7 +113,7 @@ def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_
         T_w_c=np.asarray(kf.T_w_c, np.float64), keypoints=np.asarray(kf.keypoints, np.float32),
         descriptors=np.asarray(kf.descriptors, np.uint8), depth=np.asarray(kf.depth, np.float32),
         covis=cov, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, baseline_m=cam.baseline_m,
-        width=cam.width, height=cam.height, imu=imu_delta_of(kf))
+        width=cam.width, height=cam.height, imu=imu_delta_of(kf) if imu is True else imu or None)
 
 
 @dataclass
@@ -166,6 +169,7 @@ class Uploader:
         self._kfs: dict[int, Any] = {}
         self._covis: dict[int, dict[int, int]] = {}
         self._sizes: dict[int, int] = {}
+        self._imu: dict[int, ImuDelta] = {}
         self.acked: set[int] = set()                       # K_g,edge
         self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
         self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
@@ -197,6 +201,9 @@ class Uploader:
                 if other in self.graph and other != kid:
                     self.graph.set_covisibility(kid, int(other), int(w))
             self._kfs[kid], self._covis[kid] = kf, {int(a): int(w) for a, w in cv.items()}
+            delta = imu_delta_of(kf)
+            if delta is not None:
+                self._imu[kid] = delta
             self._sizes[kid] = len(encode(keyframe_message(kf, cv, self.cam, self.dev)))
 
     def on_keyframe_removed(self, kf_id: int) -> None:
@@ -256,13 +263,16 @@ class Uploader:
                                                    {c: self._sizes[c] for c in cands}, budget)
                 self.tel.emit("latency", t, {"stage": "upload_selection",
                                              "ms": (time.perf_counter() - t0) * 1e3})
+                sent_ids = set(self.acked) | set(self.in_flight)
                 for c in sorted(chosen):
                     kf = self._kfs[c]
-                    data = encode(keyframe_message(kf, self._covis[c], self.cam, self.dev))
+                    data = encode(keyframe_message(kf, self._covis[c], self.cam, self.dev,
+                                                   self._imu_to_uploaded(c, sent_ids)))
                     if not self.ep.send(keys.kf_up(self.dev), data):
                         self.stats.queue_full += 1
                         break
                     self.in_flight[c] = (now, len(data))
+                    sent_ids.add(c)
                     sent += len(data)
                     self.stats.sent_msgs += 1
                     self.stats.sent_bytes += len(data)
@@ -278,6 +288,17 @@ class Uploader:
             if cap is not None:
                 self.tel.emit("capacity", t, {"direction": "up", "bps": cap})
             self._heartbeat(t)
+
+    def _imu_to_uploaded(self, kf_id: int, uploaded: set[int]) -> ImuDelta | None:
+        """kf_id's IMU delta re-based on the previous uploaded keyframe (composing the deltas
+        of the keyframes in between; stops where a delta is missing)."""
+        d = self._imu.get(kf_id)
+        seen = {kf_id}
+        while d is not None and d.prev_kf_id not in uploaded and d.prev_kf_id in self._imu \
+                and d.prev_kf_id not in seen:
+            seen.add(d.prev_kf_id)
+            d = compose(self._imu[d.prev_kf_id], d)
+        return d
 
     def _heartbeat(self, t: float) -> None:
         self.ep.send(keys.map_ack(self.dev), encode(MapAck(self.dev, self.map_version, t)))
