@@ -6,8 +6,9 @@ device reports "run" {event: end} evaluates that run (in the caller's thread, no
 `results/<run-id>/` gets telemetry.jsonl, summary.json, report.md, PNGs, metrics.json and
 run.rrd, and the results store gets the run + metric rows.
 
-Records of a device's run: its own (role device/edge with that device_id) plus every netem
-record, from the device's "run" start (or collector start) to its end.
+Records of a device's run, from its "run" start (or collector start) to its end: its own
+device records, and edge/netem records naming it (payload "device", else device_id) or
+coming from a shared sender id (e.g. the edge's "edge").
 """
 
 from __future__ import annotations
@@ -113,11 +114,12 @@ class Collector:
 
     # -- caller's thread ----------------------------------------------------------------
     def records_of(self, device_id: str) -> list[Any]:
-        """Snapshot of the current run's records of `device_id` (+ netem records)."""
+        """Snapshot of the current run's records of `device_id` (see `_belongs`)."""
         with self._lock:
             start = self._start_index.get(device_id, 0)
-            return [r for r in self._records[start:]
-                    if r.device_id == device_id or r.role == "netem"]
+            recs = self._records[start:]
+        devices = {r.device_id for r in recs if r.role == "device"}
+        return [r for r in recs if _belongs(r, device_id, devices)]
 
     def finish_run(self, device_id: str, end_payload: dict[str, Any] | None = None,
                    status: str | None = None) -> dict[str, Any]:
@@ -179,3 +181,15 @@ class Collector:
                 log.warning("run of %s did not end: evaluating as incomplete", dev)
                 done.append(self.finish_run(dev, status="incomplete"))
         return done
+
+
+def _belongs(r: Any, device_id: str, devices: set[str]) -> bool:
+    """Whether record `r` is part of `device_id`'s run: device records by id; edge/netem
+    records by payload "device" when present, else by id, else shared senders (an id that
+    is no device's, e.g. the edge's "edge") count for every device."""
+    if r.role == "device":
+        return bool(r.device_id == device_id)
+    owner = r.payload.get("device")
+    if isinstance(owner, str):
+        return owner == device_id
+    return bool(r.device_id == device_id or r.device_id not in devices)

@@ -30,9 +30,11 @@ def _T(p: np.ndarray, q: np.ndarray) -> list[float]:
 
 def synthetic_telemetry(gt: PoseArrays, duration_s: float = 120.0, rate_hz: float = 20.0,
                         seed: int = 0, device_id: str = "dev0", sigma_m: float = 0.03,
-                        wall_t0: float = 1.7e9, lost_frames: tuple[int, int] = (300, 320)
-                        ) -> list[Any]:
-    """Telemetry records (device, edge, netem) of a `duration_s` run, sorted by wall time."""
+                        wall_t0: float = 1.7e9, lost_frames: tuple[int, int] = (300, 320),
+                        edge_id: str = "edge", netem_id: str = "netem") -> list[Any]:
+    """Telemetry records (device, edge, netem) of a `duration_s` run, sorted by wall time.
+    Edge and netem records carry their own sender ids (`edge_id`, `netem_id`) like the real
+    services do."""
     from wire.schemas import TELEMETRY_KINDS, Telemetry
 
     with_kf_events = "kf_event" in TELEMETRY_KINDS    # requested from wire (INTERFACES Changes)
@@ -47,7 +49,8 @@ def synthetic_telemetry(gt: PoseArrays, duration_s: float = 120.0, rate_hz: floa
         if kind == "kf_event" and not with_kf_events:
             return
         wall = wall_t0 + (ts - t_seq[0]) + dw
-        recs.append(Telemetry(role, device_id, kind, float(ts), float(wall), payload))
+        sender = {"device": device_id, "edge": edge_id, "netem": netem_id}[role]
+        recs.append(Telemetry(role, sender, kind, float(ts), float(wall), payload))
 
     emit("device", "run", t_seq[0], {"event": "start", "sequence": "V101", "policy": "adaptslam",
                                      "mode": "stereo", "trace": "foot1", "scale": 1.0,

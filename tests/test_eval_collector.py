@@ -89,6 +89,7 @@ def test_collector_counts_malformed_and_evaluates_run(tmp_path: Path) -> None:
         assert m["telemetry_malformed"][0] == len(_garbage())
         assert m["telemetry_records"][0] == len(recs)
         assert m["ate_rmse"][0] < 0.2 and m["tracking_loss_episodes"][0] == 1
+        assert m["kf_latency.e2e.n"][0] > 0 and m["capacity_up_mean"][0] > 0   # edge, netem
         assert st.get_run(res["run_id"])["policy"] == "adaptslam"
 
 
