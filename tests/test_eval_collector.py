@@ -104,3 +104,40 @@ def test_collector_incomplete_run_on_timeout(tmp_path: Path) -> None:
     done = col.wait_runs(1, timeout_s=0.3)
     assert len(done) == 1 and done[0]["status"] == "incomplete"
     assert col.malformed.count == 1
+
+
+def test_evaluate_cli_exits_after_run_end(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from wire.telemetry import ZenohTelemetrySink
+
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    exe = Path(sys.executable).with_name("adaptslam")
+    proc = subprocess.Popen([str(exe), "evaluate", "--listen", ep, "--out", str(tmp_path),
+                             "--until-run-end", "--timeout", "60", "--no-rrd"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        session = open_session([], [ep])
+        sink = ZenohTelemetrySink(session, "device", "dev0")
+        gt = euroc_groundtruth("V1_01_easy")
+        recs = [r for r in synthetic_telemetry(gt, duration_s=4.0, seed=2) if r.role == "device"]
+        probe = session.declare_publisher(keys.telemetry("device", "dev0", "run"))
+        deadline = time.monotonic() + 20
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        probe.put(b"not telemetry")
+        for r in recs:
+            sink.emit(r.kind, r.seq_time_s, r.payload)
+            time.sleep(0.0005)
+        out, _ = proc.communicate(timeout=60)
+        session.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "1 malformed" in out
+    runs = [d for d in tmp_path.iterdir() if d.is_dir()]
+    assert len(runs) == 1 and (runs[0] / "report.md").is_file()
+    assert (tmp_path / "results.sqlite").is_file()
