@@ -1,0 +1,233 @@
+"""The device loop: play a sequence → track → keyframes → local mapping (policy + local BA)
+→ edge link hooks → trajectory.txt (TUM, body frame in world, seconds) + summary.json.
+
+World frame: stereo mode — the body frame at the first frame; stereo-inertial — gravity
+aligned (z up) at the first body position, yaw 0. Frame poses are stored relative to their
+reference keyframe and re-anchored on the final keyframe poses when the trajectory is written
+(so local-BA corrections reach the trajectory, as ORB-SLAM does).
+
+Edge link (`--edge inproc|zenoh`, built by device.cli or passed in): the loop calls
+`on_keyframe(kf)` (kf.extra["covis"] set) per inserted keyframe, `tick(seq_time_s)` per frame
+and `poll_map()` → [(kf_id, T_w_c)]: those keyframes get the edge's pose and join the anchor
+pool K_g,user used by the local-map policy. Telemetry kinds: run, pose, keyframe, latency,
+counter, kf_event.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adaptslam.config import Config
+from adaptslam.paths import atomic_write_text
+from device.metrics import ate_se3, percentiles, tum_text
+from device.player import Player
+from slam.camera import StereoCamera, se3_inv
+from slam.features import OrbExtractor
+from slam.imu import ImuFrontend, ImuNoiseParams
+from slam.local_mapping import LocalMapper, LocalMapStats
+from slam.map import Map
+from slam.tracking import Tracker, TrackerConfig, TrackState
+
+log = logging.getLogger(__name__)
+
+
+class _NullSink:
+    def emit(self, kind: str, seq_time_s: float, payload: dict[str, Any]) -> None:
+        return None
+
+
+def camera_of(seq: Any) -> tuple[StereoCamera, Any]:
+    """(rectified StereoCamera, StereoRectification) of a sequences.Sequence."""
+    c = seq.calib
+    rect = c.rectify()
+    cam = StereoCamera(float(rect.fx), float(rect.fy), float(rect.cx), float(rect.cy),
+                       float(rect.baseline_m), int(c.width), int(c.height))
+    return cam, rect
+
+
+def graph_json(graph: Any, kf_log: list[dict[str, Any]], mode: str, imu_weight: float,
+               min_covis_weight: int) -> dict[str, Any]:
+    """The pose graph as an edge list + the keyframe insertion stream (for --record-graph)."""
+    return {"version": 1, "mode": mode, "imu_weight": imu_weight,
+            "min_covis_weight": min_covis_weight, "keyframes": kf_log,
+            "nodes": list(graph.ids()),
+            "edges": [[int(a), int(b), float(w)] for a, b, w in graph.edges()]}
+
+
+def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
+               telemetry: Any | None = None, *, sequence: Any | None = None,
+               record_graph: Path | None = None) -> dict[str, Any]:
+    """Run one device session (see module doc); returns the summary dict (also written)."""
+    from sequences import load_sequence
+    from slam.selection import get_policy
+    from slam.uncertainty import PoseGraph
+
+    run = cfg.run
+    tel = telemetry or _NullSink()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seq = sequence if sequence is not None else load_sequence(run.sequence)
+    inertial = run.mode == "stereo-inertial"
+    cam, rect = camera_of(seq)
+    T_B_C = np.asarray(rect.T_B_C0rect, np.float64)
+    T_C_B = se3_inv(T_B_C)
+    orb = seq.calib.orb
+    ex = OrbExtractor(run.n_features, orb.scale_factor, orb.n_levels, orb.ini_th_fast,
+                      orb.min_th_fast)
+    mp = Map(orb.scale_factor, orb.n_levels)
+    tracker = Tracker(cam, ex, mp, TrackerConfig(camera_rate_hz=seq.calib.camera_rate_hz),
+                      inertial=inertial)
+    graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)
+    policy = get_policy(run.policy, cfg.selection)
+    l_loc, l_f = cfg.local_map_sizes(run.mode)
+    anchors: set[int] = set()
+    lm_stats: list[LocalMapStats] = []
+
+    def on_lm(st: LocalMapStats) -> None:
+        lm_stats.append(st)
+        kf = mp.keyframes.get(st.kf_id)
+        t_s = kf.t_ns * 1e-9 if kf is not None else 0.0
+        tel.emit("latency", t_s, {"stage": "local_map_selection", "ms": st.selection_ms,
+                                  "kf_id": st.kf_id, "policy": run.policy,
+                                  "fixed_rule": st.fixed_rule})
+        tel.emit("latency", t_s, {"stage": "local_ba", "ms": st.ba_ms, "kf_id": st.kf_id})
+
+    mapper = LocalMapper(mp, cam, T_B_C, policy, graph, l_loc, l_f, inertial,
+                         orb.scale_factor, run.ba_iterations,
+                         anchor_pool=lambda: sorted(anchors), on_done=on_lm)
+    if run.local_mapping_thread:
+        mapper.start()
+    imu: ImuFrontend | None = None
+    T_w_c0: np.ndarray = T_B_C.copy()          # world = body at t0 (stereo)
+    if inertial:
+        n = seq.calib.imu
+        imu = ImuFrontend(seq.imu_t_ns, seq.imu_gyro, seq.imu_acc,
+                          ImuNoiseParams(n.gyro_noise, n.acc_noise, n.gyro_walk, n.acc_walk),
+                          T_B_C, run.imu_max_gap_s)
+        init = imu.initialise(int(seq.cam_t_ns[0]))
+        T_w_b0 = np.eye(4)
+        T_w_b0[:3, :3] = init.R_w_b
+        T_w_c0 = T_w_b0 @ T_B_C
+    player = Player(seq, rect, run.max_frames, run.realtime, cfg.link.time_scale)
+    tel.emit("run", 0.0, {"event": "start", "config": cfg.to_dict(), "sequence": seq.name,
+                          "policy": run.policy, "mode": run.mode, "trace": cfg.link.up_trace,
+                          "scale": cfg.link.time_scale})
+    rel_poses: list[tuple[int, int, np.ndarray]] = []     # (t_ns, ref kf, T_ref_c)
+    events: dict[str, int] = {}
+    lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": []}
+    kf_log: list[dict[str, Any]] = []
+    last_t_ns: int | None = None
+    prev_kf = None
+    processed = tracked = 0
+    t_start = time.perf_counter()
+    t0_ns = int(seq.cam_t_ns[0])
+    for i, t_ns, left, right in player.frames():
+        processed += 1
+        seq_t = (t_ns - t0_ns) * 1e-9
+        R_prior = None
+        if imu is not None and last_t_ns is not None and tracker.state == TrackState.OK:
+            R_prior = imu.rotation_prior(last_t_ns, t_ns)
+        res = tracker.track(i, t_ns, left, right, T_w_c_init=T_w_c0, R_cur_last=R_prior,
+                            local_mapping_idle=mapper.idle,
+                            local_mapping_queue=mapper.queue_size)
+        events[res.event] = events.get(res.event, 0) + 1
+        for k, v in res.timings_ms.items():
+            lat[{"orb_ms": "orb", "stereo_ms": "stereo", "track_ms": "track",
+                 "total_ms": "tracking"}[k]].append(v)
+        tel.emit("latency", seq_t, {"stage": "tracking", "ms": res.timings_ms["total_ms"]})
+        if res.T_w_c is not None:
+            tracked += 1
+            last_t_ns = t_ns
+            ref = tracker.ref_kf_id if tracker.ref_kf_id is not None else 0
+            T_w_ref = mp.keyframes[ref].T_w_c
+            rel_poses.append((t_ns, ref, se3_inv(T_w_ref) @ res.T_w_c))
+            tel.emit("pose", seq_t, {"frame": i, "t_s": t_ns * 1e-9, "tracked": True,
+                                     "T_w_b": (res.T_w_c @ T_C_B).ravel()})
+        else:
+            tel.emit("pose", seq_t, {"frame": i, "t_s": t_ns * 1e-9, "tracked": False,
+                                     "T_w_b": np.full(16, np.nan)})
+        kf = res.keyframe
+        if kf is not None:
+            if imu is not None:
+                if prev_kf is None or res.event == "reinit":
+                    imu.attach_keyframe(kf, None)
+                else:
+                    imu.attach_keyframe(kf, prev_kf)
+            prev_kf = kf
+            covis = mp.covisibility(kf.id)
+            kf.extra["covis"] = covis
+            kf_log.append({"id": kf.id, "t_s": kf.t_ns * 1e-9, "event": res.event,
+                           "imu_to_previous": bool(inertial and kf.preint is not None),
+                           "covis": {str(a): int(w) for a, w in covis.items()}})
+            mapper.submit(kf.id)
+            tel.emit("keyframe", seq_t, {"kf_id": kf.id, "t_s": kf.t_ns * 1e-9,
+                                         "role": "local", "T_w_b": (kf.T_w_c @ T_C_B).ravel()})
+            tel.emit("kf_event", seq_t, {"kf_id": kf.id, "event": "created"})
+            if edge_link is not None:
+                edge_link.on_keyframe(kf)
+        if edge_link is not None:
+            edge_link.tick(seq_t)
+            for kf_id, T_w_c in edge_link.poll_map():
+                if kf_id in mp.keyframes:
+                    mp.set_pose(kf_id, T_w_c)
+                    anchors.add(int(kf_id))
+                    tel.emit("kf_event", seq_t, {"kf_id": int(kf_id), "event": "on_device"})
+    mapper.stop()
+    wall = time.perf_counter() - t_start
+    # trajectory: re-anchor frame poses on the final keyframe poses
+    t_arr = np.array([t for t, _, _ in rel_poses], np.int64)
+    T_w_b = np.array([mp.keyframes[r].T_w_c @ T_rc @ T_C_B for _, r, T_rc in rel_poses]) \
+        if rel_poses else np.zeros((0, 4, 4))
+    atomic_write_text(out_dir / "trajectory.txt", tum_text(t_arr, T_w_b))
+    summary: dict[str, Any] = {
+        "sequence": seq.name, "mode": run.mode, "policy": run.policy, "edge": run.edge,
+        "frames": int(player.n), "processed": processed, "tracked": tracked,
+        "lost": processed - tracked,
+        "dropped": int(player.n - processed - player.bad_frames),
+        "bad_frames": player.bad_frames, "bad_frame_messages": player.bad_messages[:20],
+        "tracked_ratio": tracked / max(player.n, 1),
+        "keyframes": len(mp.keyframes), "map_points": mp.n_points,
+        "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,
+        "tracking_fps": 1e3 / float(np.mean(lat["tracking"])) if lat["tracking"] else 0.0,
+        "events": events, "tracker_counters": dict(tracker.counters),
+        "latency_ms": {k: percentiles(v) for k, v in lat.items()},
+        "local_mapping": {
+            "processed": len(lm_stats), "errors": mapper.errors,
+            "selection_ms": percentiles(s.selection_ms for s in lm_stats if not s.error),
+            "ba_ms": percentiles(s.ba_ms for s in lm_stats if not s.error),
+            "mean_local": float(np.mean([len(s.local) for s in lm_stats])) if lm_stats else 0,
+            "mean_fixed": float(np.mean([len(s.fixed) for s in lm_stats])) if lm_stats else 0,
+            "fixed_rules": sorted({s.fixed_rule for s in lm_stats if s.fixed_rule}),
+            "error_messages": [s.error for s in lm_stats if s.error][:10]},
+        "anchors": len(anchors),
+    }
+    if imu is not None:
+        summary["imu"] = {"gaps": imu.gaps, "prior_gaps": imu.prior_gaps,
+                          "gap_messages": imu.gap_messages[:10],
+                          "stationary_init": bool(imu.init.stationary) if imu.init else None}
+    gt = seq.groundtruth
+    if gt is not None and len(t_arr) >= 3:
+        summary["ate"] = ate_se3(np.asarray(gt.t_ns), np.asarray(gt.p), t_arr, T_w_b[:, :3, 3])
+    if edge_link is not None and hasattr(edge_link, "summary"):
+        try:
+            summary["edge_link"] = edge_link.summary()
+        except Exception as e:  # a summary must never lose the run
+            summary["edge_link"] = {"error": str(e)}
+    if record_graph is not None:
+        atomic_write_text(Path(record_graph), json.dumps(graph_json(
+            graph, kf_log, run.mode, cfg.selection.imu_weight, cfg.selection.min_covis_weight)))
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=float))
+    for name in ("relocalised", "rejected_jump", "reinit"):
+        tel.emit("counter", seq_t if processed else 0.0,
+                 {"name": name, "value": tracker.counters[name]})
+    tel.emit("run", seq_t if processed else 0.0,
+             {"event": "end", "config": {}, "sequence": seq.name, "policy": run.policy,
+              "mode": run.mode, "trace": cfg.link.up_trace, "scale": cfg.link.time_scale,
+              "status": "complete", "out_dir": str(out_dir)})
+    return summary

@@ -1,0 +1,181 @@
+"""Local mapping: per new keyframe, covisibility → pose graph, point culling, local-map
+selection by the configured policy (K_loc, K_fixed) and local BA — in its own thread.
+
+Latencies are measured separately: `selection_ms` (policy.select_local) and `ba_ms` (GTSAM
+build + LM + write-back). K_g,user (anchor pool) comes from `anchor_pool()` (keyframes whose
+optimised pose came back from the edge); while it is empty the policy applies ORB-SLAM3's
+fixed rule (it reports `fixed_rule`). Errors inside the thread are logged and counted, never
+raised into tracking.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from slam.camera import StereoCamera
+from slam.local_ba import BAResult, local_bundle_adjustment
+from slam.map import Map
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LocalMapStats:
+    """What local mapping did for one keyframe (times in ms)."""
+
+    kf_id: int
+    selection_ms: float = 0.0
+    ba_ms: float = 0.0
+    covis_ms: float = 0.0
+    culled_points: int = 0
+    local: list[int] = field(default_factory=list)
+    fixed: list[int] = field(default_factory=list)
+    fixed_rule: str = ""
+    unc: float | None = None
+    ba: BAResult | None = None
+    error: str = ""
+
+
+class LocalMapper:
+    """Runs `process(kf_id)` for each submitted keyframe (inline or in a worker thread)."""
+
+    def __init__(self, map_: Map, cam: StereoCamera, T_B_C: np.ndarray, policy: Any,
+                 graph: Any, l_loc: int, l_f: int, inertial: bool = False,
+                 scale_factor: float = 1.2, ba_iterations: int = 10,
+                 anchor_pool: Callable[[], Sequence[int]] | None = None,
+                 on_done: Callable[[LocalMapStats], None] | None = None) -> None:
+        self.map, self.cam, self.T_B_C = map_, cam, T_B_C
+        self.policy, self.graph = policy, graph
+        self.l_loc, self.l_f = l_loc, l_f
+        self.inertial = inertial
+        self.scale_factor = scale_factor
+        self.ba_iterations = ba_iterations
+        self.anchor_pool = anchor_pool or (lambda: [])
+        self.on_done = on_done
+        self.stats: list[LocalMapStats] = []
+        self.errors = 0
+        self._q: queue.Queue[int | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._busy = threading.Event()
+        self.graph_lock = threading.RLock()
+
+    # ------------------------------------------------------------------ thread
+    def start(self) -> None:
+        """Start the worker thread (submit() then queues instead of running inline)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="local-mapping", daemon=True)
+            self._thread.start()
+
+    def submit(self, kf_id: int) -> None:
+        """Process kf_id: queued for the worker if started, else right now."""
+        if self._thread is None:
+            self._safe_process(kf_id)
+        else:
+            self._q.put(kf_id)
+
+    @property
+    def queue_size(self) -> int:
+        return self._q.qsize()
+
+    @property
+    def idle(self) -> bool:
+        return self._q.empty() and not self._busy.is_set()
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Block until the queue is drained (True) or timeout."""
+        t_end = time.monotonic() + timeout_s
+        while not self.idle:
+            if time.monotonic() > t_end:
+                return False
+            time.sleep(0.002)
+        return True
+
+    def stop(self) -> None:
+        """Finish queued work and stop the worker."""
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            kf_id = self._q.get()
+            if kf_id is None:
+                return
+            self._busy.set()
+            try:
+                self._safe_process(kf_id)
+            finally:
+                self._busy.clear()
+
+    def _safe_process(self, kf_id: int) -> LocalMapStats:
+        try:
+            st = self.process(kf_id)
+        except Exception as e:  # never take tracking down
+            self.errors += 1
+            log.exception("local mapping failed on keyframe %s", kf_id)
+            st = LocalMapStats(kf_id, error=f"{type(e).__name__}: {e}")
+        self.stats.append(st)
+        if self.on_done is not None:
+            self.on_done(st)
+        return st
+
+    # ------------------------------------------------------------------ work
+    def process(self, kf_id: int) -> LocalMapStats:
+        """Covisibility → graph, culling, selection, local BA for keyframe kf_id."""
+        st = LocalMapStats(kf_id)
+        t0 = time.perf_counter()
+        kf = self.map.keyframes[kf_id]
+        covis = self.map.covisibility(kf_id)
+        kf.extra["covis"] = covis
+        with self.graph_lock:
+            ids = self.graph.ids()
+            imu_prev = (self.inertial and kf.preint is not None and len(ids) > 0
+                        and kf.prev_kf_id == ids[-1])
+            self.graph.add_keyframe(kf_id, imu_to_previous=imu_prev)
+            for other, w in covis.items():
+                if other in self.graph:
+                    self.graph.set_covisibility(kf_id, other, w)
+        st.culled_points = self._cull_points(kf_id)
+        t1 = time.perf_counter()
+        st.covis_ms = (t1 - t0) * 1e3
+        with self.graph_lock:
+            anchors = [a for a in self.anchor_pool() if a in self.graph and a != kf_id]
+            aset = set(anchors)
+            comp = self.graph.component([kf_id], self.graph.ids())
+            candidates = [k for k in self.graph.ids() if k != kf_id and k not in aset
+                          and k in comp]
+            anchors = [a for a in anchors if a in comp]
+            sel = self.policy.select_local(self.graph, kf_id, candidates, anchors,
+                                           self.l_loc, self.l_f)
+        t2 = time.perf_counter()
+        st.selection_ms = (t2 - t1) * 1e3
+        st.local, st.fixed = list(sel.local), list(sel.fixed)
+        st.fixed_rule, st.unc = sel.fixed_rule, sel.unc
+        st.ba = local_bundle_adjustment(self.map, st.local, st.fixed, self.cam, self.T_B_C,
+                                        self.scale_factor, self.inertial, self.ba_iterations)
+        st.ba_ms = (time.perf_counter() - t2) * 1e3
+        return st
+
+    def _cull_points(self, kf_id: int) -> int:
+        """ORB-SLAM-style culling of recent points: found/visible < 25 %, or seen by ≤ 2
+        keyframes two keyframes after creation."""
+        with self.map.lock:
+            ids = self.map.recent_point_ids(max(0, kf_id - 3))
+            ids = ids[self.map.first_keyframe(ids) < kf_id]
+            if len(ids) == 0:
+                return 0
+            ratio = self.map.found_ratio(ids)
+            nobs = self.map.n_observations(ids)
+            age = kf_id - self.map.first_keyframe(ids)
+            bad = (ratio < 0.25) | ((age >= 2) & (nobs <= 2))
+            self.map.remove_points(ids[bad])
+            return int(bad.sum())

@@ -1,0 +1,222 @@
+"""The device's map: keyframes, map points and their observations, covisibility.
+
+KeyFrame poses are T_w_c (world ← rectified left camera, 4x4, metres). Map points live in
+growable numpy arrays (positions in world metres, one representative ORB descriptor, viewing
+distance range for scale prediction, tracking counters); observations are per point a dict
+kf_id → keypoint index. All mutation goes through `Map` methods under `Map.lock` (an RLock)
+so tracking and the local-mapping thread can share it.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class KeyFrame:
+    """A keyframe: features of the rectified left image + stereo depth + map-point links."""
+
+    id: int
+    t_ns: int
+    T_w_c: np.ndarray                 # 4x4 world ← rectified left camera
+    keypoints: np.ndarray             # (n,2) float32 px
+    descriptors: np.ndarray           # (n,32) uint8
+    depth: np.ndarray                 # (n,) float32 m, nan = no stereo
+    point_ids: np.ndarray             # (n,) int64, -1 = no map point
+    levels: np.ndarray                # (n,) int8 pyramid level
+    right_x: np.ndarray               # (n,) float32 px in the rectified right image, nan = none
+    # stereo-inertial state (None in stereo mode)
+    velocity_w: np.ndarray | None = None      # (3,) m/s, body velocity in world
+    bias: np.ndarray | None = None            # (6,) acc (m/s²) then gyro (rad/s)
+    preint: Any = None                        # gtsam.PreintegratedCombinedMeasurements prev→this
+    prev_kf_id: int | None = None             # keyframe the preintegration starts at
+    extra: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+class Map:
+    """Keyframes + map points (see module doc). Point ids are dense ints, never reused."""
+
+    def __init__(self, scale_factor: float = 1.2, n_levels: int = 8, capacity: int = 4096) -> None:
+        self.lock = threading.RLock()
+        self.keyframes: dict[int, KeyFrame] = {}
+        self.scale_factor = scale_factor
+        self.n_levels = n_levels
+        self._n = 0
+        self._pos = np.zeros((capacity, 3))
+        self._desc = np.zeros((capacity, 32), np.uint8)
+        self._valid = np.zeros(capacity, bool)
+        self._first_kf = np.zeros(capacity, np.int64)
+        self._max_dist = np.zeros(capacity, np.float32)
+        self._visible = np.zeros(capacity, np.int32)
+        self._found = np.zeros(capacity, np.int32)
+        self._obs: list[dict[int, int]] = []
+        self.version = 0
+
+    # ---------------------------------------------------------------- points
+    @property
+    def n_points(self) -> int:
+        return int(self._valid[: self._n].sum())
+
+    def _grow(self, extra: int) -> None:
+        need = self._n + extra
+        cap = len(self._valid)
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        for name in ("_pos", "_desc", "_valid", "_first_kf", "_max_dist", "_visible", "_found"):
+            old = getattr(self, name)
+            arr = np.zeros((new, *old.shape[1:]), old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+
+    def create_points(self, kf: KeyFrame, kp_idx: np.ndarray, P_w: np.ndarray) -> np.ndarray:
+        """New points at P_w (m,3) observed by kf at keypoints kp_idx; links kf.point_ids."""
+        with self.lock:
+            m = len(kp_idx)
+            self._grow(m)
+            ids = np.arange(self._n, self._n + m, dtype=np.int64)
+            self._n += m
+            self._pos[ids] = P_w
+            self._desc[ids] = kf.descriptors[kp_idx]
+            self._valid[ids] = True
+            self._first_kf[ids] = kf.id
+            cam_center = kf.T_w_c[:3, 3]
+            dist = np.linalg.norm(P_w - cam_center, axis=1)
+            lvl = kf.levels[kp_idx].astype(np.float64)
+            self._max_dist[ids] = dist * self.scale_factor**lvl
+            self._visible[ids] = 1
+            self._found[ids] = 1
+            for _pid, i in zip(ids.tolist(), kp_idx.tolist(), strict=True):
+                self._obs.append({kf.id: i})
+            kf.point_ids[kp_idx] = ids
+            self.version += 1
+            return ids
+
+    def points(self, ids: np.ndarray) -> np.ndarray:
+        """(m,3) world positions of point ids."""
+        return self._pos[np.asarray(ids, np.int64)].copy()
+
+    def descriptors(self, ids: np.ndarray) -> np.ndarray:
+        return self._desc[np.asarray(ids, np.int64)]
+
+    def max_distance(self, ids: np.ndarray) -> np.ndarray:
+        return self._max_dist[np.asarray(ids, np.int64)]
+
+    def is_valid(self, ids: np.ndarray) -> np.ndarray:
+        ids = np.asarray(ids, np.int64)
+        ok = (ids >= 0) & (ids < self._n)
+        out = np.zeros(len(ids), bool)
+        out[ok] = self._valid[ids[ok]]
+        return out
+
+    def set_points(self, ids: np.ndarray, P_w: np.ndarray) -> None:
+        with self.lock:
+            self._pos[np.asarray(ids, np.int64)] = P_w
+            self.version += 1
+
+    def observations(self, pid: int) -> dict[int, int]:
+        return self._obs[pid]
+
+    def n_observations(self, ids: np.ndarray) -> np.ndarray:
+        return np.array([len(self._obs[i]) for i in np.asarray(ids).tolist()], np.int32)
+
+    def first_keyframe(self, ids: np.ndarray) -> np.ndarray:
+        return self._first_kf[np.asarray(ids, np.int64)]
+
+    def count_visible_found(self, visible: np.ndarray, found: np.ndarray) -> None:
+        """Tracking counters (ORB-SLAM's mnVisible/mnFound) for culling."""
+        np.add.at(self._visible, np.asarray(visible, np.int64), 1)
+        np.add.at(self._found, np.asarray(found, np.int64), 1)
+
+    def found_ratio(self, ids: np.ndarray) -> np.ndarray:
+        ids = np.asarray(ids, np.int64)
+        return self._found[ids] / np.maximum(self._visible[ids], 1)
+
+    def add_observation(self, pid: int, kf: KeyFrame, kp_idx: int) -> None:
+        with self.lock:
+            if not self._valid[pid]:
+                return
+            self._obs[pid][kf.id] = kp_idx
+            kf.point_ids[kp_idx] = pid
+
+    def remove_observation(self, pid: int, kf_id: int) -> None:
+        """Unlink one observation (e.g. a BA outlier); the point dies with < 1 observation."""
+        with self.lock:
+            obs = self._obs[pid]
+            i = obs.pop(kf_id, None)
+            kf = self.keyframes.get(kf_id)
+            if i is not None and kf is not None and kf.point_ids[i] == pid:
+                kf.point_ids[i] = -1
+            if not obs:
+                self._valid[pid] = False
+
+    def remove_points(self, ids: np.ndarray) -> None:
+        """Cull points: invalidate and unlink from every keyframe observing them."""
+        with self.lock:
+            for pid in np.asarray(ids, np.int64).tolist():
+                if not self._valid[pid]:
+                    continue
+                self._valid[pid] = False
+                for kf_id, i in self._obs[pid].items():
+                    kf = self.keyframes.get(kf_id)
+                    if kf is not None and kf.point_ids[i] == pid:
+                        kf.point_ids[i] = -1
+                self._obs[pid] = {}
+            self.version += 1
+
+    # ------------------------------------------------------------- keyframes
+    def add_keyframe(self, kf: KeyFrame) -> None:
+        """Insert kf and register its observations of existing points (kf.point_ids ≥ 0)."""
+        with self.lock:
+            if kf.id in self.keyframes:
+                raise ValueError(f"Map.add_keyframe: keyframe id {kf.id} already in the map")
+            self.keyframes[kf.id] = kf
+            idx = np.flatnonzero(kf.point_ids >= 0)
+            pids = kf.point_ids[idx]
+            valid = self.is_valid(pids)
+            kf.point_ids[idx[~valid]] = -1
+            for pid, i in zip(pids[valid].tolist(), idx[valid].tolist(), strict=True):
+                self._obs[pid][kf.id] = i
+            self.version += 1
+
+    def keyframe_ids(self) -> list[int]:
+        return list(self.keyframes)
+
+    def set_pose(self, kf_id: int, T_w_c: np.ndarray) -> None:
+        with self.lock:
+            self.keyframes[kf_id].T_w_c = np.array(T_w_c, dtype=np.float64)
+            self.version += 1
+
+    def covisibility(self, kf_id: int) -> dict[int, int]:
+        """Other keyframe id → number of map points shared with kf_id."""
+        with self.lock:
+            kf = self.keyframes[kf_id]
+            counts: dict[int, int] = {}
+            pids = kf.point_ids[kf.point_ids >= 0]
+            for pid in pids.tolist():
+                for other in self._obs[pid]:
+                    if other != kf_id:
+                        counts[other] = counts.get(other, 0) + 1
+            return counts
+
+    def local_point_ids(self, kf_ids: list[int]) -> np.ndarray:
+        """Unique valid map point ids observed by any of kf_ids."""
+        with self.lock:
+            arrs = [self.keyframes[k].point_ids for k in kf_ids if k in self.keyframes]
+        if not arrs:
+            return np.zeros(0, np.int64)
+        ids = np.unique(np.concatenate(arrs))
+        ids = ids[ids >= 0]
+        return ids[self.is_valid(ids)]
+
+    def recent_point_ids(self, since_kf_id: int) -> np.ndarray:
+        """Valid points first observed by a keyframe with id ≥ since_kf_id."""
+        ids = np.flatnonzero(self._valid[: self._n] & (self._first_kf[: self._n] >= since_kf_id))
+        return ids.astype(np.int64)
