@@ -91,6 +91,9 @@ class RunConfig:
     n_features: int = 1000
     max_frames: int | None = None
     seed: int = 0
+    local_mapping_thread: bool = True   # local mapping in its own thread (False: inline)
+    ba_iterations: int = 10              # LM iterations of one local BA
+    imu_max_gap_s: float = 0.05          # longer IMU gaps drop the IMU link (counted)
 
 
 @dataclass
@@ -156,6 +159,8 @@ def _check_ranges(cfg: Config) -> None:
         (run.edge in ("none", "inproc", "zenoh"), "run.edge must be none|inproc|zenoh"),
         (run.n_features >= 100, "run.n_features must be ≥ 100"),
         (run.max_frames is None or run.max_frames >= 1, "run.max_frames must be ≥ 1"),
+        (run.ba_iterations >= 1, "run.ba_iterations must be ≥ 1"),
+        (run.imu_max_gap_s > 0, "run.imu_max_gap_s must be > 0"),
     ]
     for ok, msg in checks:
         if not ok:
