@@ -37,6 +37,9 @@ def register(subparsers: Any) -> None:
     pr.add_argument("--run-id", default=None, help="run id to store --run-dir under")
     pr.add_argument("--no-rrd", action="store_true", help="skip writing run.rrd")
     pr.add_argument("--no-store", action="store_true", help="do not write the results store")
+    pr.add_argument("--paper", action="store_true",
+                    help="write the paper-reproduction report (experiments.paper_report) from "
+                    "the store into --out (default <results>/paper)")
     pr.add_argument("--json", action="store_true", help="print the result as JSON")
     pr.set_defaults(func=_report)
 
@@ -99,6 +102,16 @@ def _report(args: argparse.Namespace) -> int:
     from evaluation.report import write_runs_report
 
     db = _default_db(args.db, results_root())
+    if args.paper:
+        from experiments.paper_report import write_paper_report
+
+        if not db.is_file():
+            raise FileNotFoundError(f"results store {db} does not exist")
+        res = write_paper_report(db, args.out if args.out is not None
+                                 else results_root() / "paper")
+        print(json.dumps(res, indent=1, default=str) if args.json
+              else f"paper report {res.get('report')}")
+        return 0
     if not db.is_file():
         raise FileNotFoundError(f"results store {db} does not exist (evaluate a run first)")
     out = args.out if args.out is not None else results_root() / "report"

@@ -117,7 +117,9 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
                      malformed: mt.MalformedLog | None = None,
                      extra_meta: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate one run: ATE/RPE, telemetry metrics, store rows (if `db`), report.md + PNGs and
-    run.rrd in `out_dir` (default `run_dir`). Returns {run_id, metrics, files, seconds}."""
+    run.rrd in `out_dir` (default `run_dir`). `extra_meta` overrides the run metadata; keys
+    beyond the run columns are stored in the run's extra_json. Returns {run_id, metrics,
+    files, status, seconds, notes}."""
     t0 = time.perf_counter()
     inp = load_run_dir(run_dir, records)
     if malformed is not None:
@@ -171,6 +173,9 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
 
         with ResultsStore(db) as st:
             store_meta = {k: meta.get(k) for k in (*META_KEYS, "config")}
+            store_meta["seed"] = _int_or_none(store_meta.get("seed"))
+            store_meta.update({k: v for k, v in (extra_meta or {}).items()
+                               if k not in store_meta and k != "run_id"})   # → extra_json
             store_meta.update(run_id=run_id or meta.get("run_id"), status=status,
                               run_dir=str(out), source_dir=str(run_dir))
             run_id = st.add_run(store_meta)
@@ -184,6 +189,19 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
     atomic_write_text(out / "metrics.json", json.dumps(metrics_json, indent=1, default=float))
     return {"run_id": run_id, "metrics": values, "files": files, "status": status,
             "seconds": time.perf_counter() - t0, "notes": notes}
+
+
+def _int_or_none(v: Any) -> int | None:
+    """Seeds from JSON may arrive as 3, 3.0 or "3"; anything else is not a seed."""
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, int):
+        return v
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+        return int(v)
+    return None
 
 
 def _status(meta: dict[str, Any], inp: RunInputs) -> str:

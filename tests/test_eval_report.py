@@ -27,7 +27,8 @@ def test_run_report_from_run_dir(gt, tmp_path: Path) -> None:
     write_euroc_like_run(run, gt, sigma_m=0.02, seed=4)
     write_jsonl(run / "telemetry.jsonl", synthetic_telemetry(gt, duration_s=20.0, seed=4))
     db = tmp_path / "r.sqlite"
-    res = write_run_report(run, db=db, gt=gt, rrd=False)
+    res = write_run_report(run, db=db, gt=gt, rrd=False,
+                           extra_meta={"sweep": "fig6", "seed": 4.0})
     expect = ate_rmse(gt, read_tum(run / "trajectory.txt"))
     assert res["metrics"]["ate_rmse"] == (pytest.approx(expect["rmse_m"], abs=1e-12), "m")
     for key in ("trajectory", "ate_over_time", "latency", "link", "report"):
@@ -38,6 +39,7 @@ def test_run_report_from_run_dir(gt, tmp_path: Path) -> None:
     with ResultsStore(db) as st:
         row = st.get_run(res["run_id"])
         assert (row["sequence"], row["policy"], row["seed"]) == ("V101", "adaptslam", 4)
+        assert row["extra"]["sweep"] == "fig6"
         assert st.metrics(res["run_id"])["ate_rmse"][0] == pytest.approx(expect["rmse_m"])
     assert json.loads((run / "metrics.json").read_text())["ate_rmse"]["unit"] == "m"
 
