@@ -131,7 +131,8 @@ class Collector:
         start = self._start_payload.get(device_id, {})
         end = end_payload or {}
         summary = {k: v for k, v in start.items() if k != "event"}
-        summary.update({k: v for k, v in end.items() if k != "event"})
+        summary.update({k: v for k, v in end.items()      # an empty end "config" keeps start's
+                        if k != "event" and not (v in ({}, [], None, "") and k in summary)})
         summary["device_id"] = device_id
         if status:
             summary["status"] = status

@@ -132,10 +132,19 @@ def latency_samples(records: Iterable[Record]) -> dict[str, list[float]]:
 def latency_by_stage(records: Iterable[Record]) -> dict[str, dict[str, float]]:
     """Per-stage latency statistics in ms, plus "local_map_total" = local_map_selection +
     local_ba per keyframe (Table I of the paper: local map construction and optimisation)."""
+    records = list(records)
     per = latency_samples(records)
     out = {s: percentiles(v) for s, v in sorted(per.items())}
     sel, ba = per.get("local_map_selection", []), per.get("local_ba", [])
-    if sel and ba and len(sel) == len(ba):
+    by_kf: dict[int, dict[str, float]] = defaultdict(dict)
+    for r in of_kind(records, "latency"):
+        kf, stage, ms = r.payload.get("kf_id"), r.payload.get("stage"), _num(r.payload.get("ms"))
+        if isinstance(kf, int) and stage in ("local_map_selection", "local_ba") and ms is not None:
+            by_kf[kf].setdefault(stage, ms)
+    paired = [d["local_map_selection"] + d["local_ba"] for d in by_kf.values() if len(d) == 2]
+    if paired:                                  # records name their keyframe: pair by kf_id
+        out["local_map_total"] = percentiles(paired)
+    elif sel and ba and len(sel) == len(ba):
         out["local_map_total"] = percentiles([a + b for a, b in zip(sel, ba, strict=True)])
     elif sel or ba:
         tot = percentiles(sel or ba)

@@ -201,6 +201,8 @@ class RunRecorder:
         """Estimated body pose (4x4 world <- body) of `frame` at sequence time `t_s`."""
         self._at(frame, wall)
         T = np.asarray(T_w_b, np.float64).reshape(4, 4)
+        if not np.all(np.isfinite(T)):          # lost frames carry NaN poses
+            return
         q = rot_to_quat(T[None, :3, :3])[0]
         self._transform(T[:3, 3].copy(), np.array([q[1], q[2], q[3], q[0]]))
         if tracked:
@@ -218,7 +220,10 @@ class RunRecorder:
     def log_keyframe(self, frame: int | None, wall: float, kf_id: int, role: str,
                      T_w_b: np.ndarray) -> None:
         self._at(frame, wall)
-        self._kf_pos[kf_id] = np.asarray(T_w_b, np.float64).reshape(4, 4)[:3, 3].copy()
+        pos = np.asarray(T_w_b, np.float64).reshape(4, 4)[:3, 3].copy()
+        if not np.all(np.isfinite(pos)):
+            return
+        self._kf_pos[kf_id] = pos
         self._kf_role[kf_id] = role
         self._dirty_kf = True
 

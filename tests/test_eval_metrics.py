@@ -38,6 +38,14 @@ def test_latency_percentiles_and_local_map_total() -> None:
     assert st["local_ba"]["p50"] == 50 and st["local_ba"]["p90"] == pytest.approx(90)
     assert st["local_ba"]["n"] == 101 and st["local_ba"]["max"] == 100
     assert st["local_map_total"]["mean"] == pytest.approx(51.0)
+    # with kf ids (as the device sends them) stages are paired per keyframe, any order
+    recs = [T("device", "latency", 0, {"stage": "local_ba", "ms": 10.0 * k, "kf_id": k})
+            for k in range(5)]
+    recs += [T("device", "latency", 0, {"stage": "local_map_selection", "ms": 1.0, "kf_id": k})
+             for k in (4, 3, 2, 1)]
+    st = latency_by_stage(recs)
+    assert st["local_map_total"]["n"] == 4
+    assert st["local_map_total"]["mean"] == pytest.approx(1.0 + 25.0)
 
 
 def test_link_series_prefer_netem_and_bin_messages() -> None:
