@@ -256,7 +256,7 @@ class Uploader:
             if probe and cands:
                 budget = max(budget, min(self._sizes[c] for c in cands))
             sent = 0
-            if cands and budget > 0 and queued <= max(D, 0.0):
+            if cands and budget > 0 and queued <= max(D, 0.0) + max_msg:
                 t0 = time.perf_counter()
                 on_edge = [k for k in self.acked if k in self.graph]
                 chosen = self.policy.select_upload(self.graph, cands, on_edge,

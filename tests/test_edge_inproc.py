@@ -13,7 +13,7 @@ from edge_helpers import micro_camera, micro_keyframes, upload_messages
 from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore
 from experiments.inproc_edge import InProcEdgeLink
-from traces import Trace
+from traces import Trace, load_trace
 from wire import keys
 from wire.codec import pack
 from wire.inproc import InProcLink
@@ -64,17 +64,21 @@ def test_loop_uploads_everything_and_merges_maps(budget: str) -> None:
 
 @pytest.mark.parametrize("outage_s", [4.0, 30.0])
 def test_outage_then_recovery_loses_nothing(outage_s: float) -> None:
-    # 2 s of link, an outage, then link again (foot3-like 4 s and a 30 s one)
-    tr = Trace(np.array([2.0, outage_s, 1000.0]), np.array([2e6, 0.0, 2e6]))
+    if outage_s == 4.0:   # foot3's real 4 s outage (trace 444.79-448.79 s) at run time 2.79 s
+        tr = load_trace("foot3").scaled(offset_s=442.0)
+        share, t_out = 0.05, 2.79
+        assert tr.capacity_bps(3.0) == 0 and tr.capacity_bps(6.7) == 0
+    else:                 # a synthetic 30 s outage after 2 s of link
+        tr = Trace(np.array([2.0, outage_s, 1000.0]), np.array([2e6, 0.0, 2e6]))
+        share, t_out = 0.5, 2.0
     kfs = micro_keyframes()
-    link = InProcEdgeLink(micro_camera(), up=tr, down=tr, share=0.5, budget="oracle")
+    link = InProcEdgeLink(micro_camera(), up=tr, down=tr, share=share, budget="oracle")
     t = _play(link, kfs, tail_s=0.0)
-    assert t < 2.0 + outage_s                                  # still inside the outage
+    assert t < t_out + outage_s                                # still inside the outage
     stalled = len(link.uploader.acked)
     assert stalled < len(kfs)
-    link.drain(2.0 + outage_s + 20.0)
+    link.drain(t_out + outage_s + 20.0)
     _assert_complete(link, len(kfs))
-    assert link.edge.snapshot()["duplicates"] >= 0
 
 
 def test_estimated_budget_recovers_after_outage() -> None:
