@@ -15,7 +15,7 @@ POLICY   ?= adaptslam
 MODE     ?= stereo
 PYTEST_ARGS ?=
 
-.PHONY: help setup test unit lint bench clean run-trace
+.PHONY: help setup test unit lint bench clean run-trace images
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
@@ -39,6 +39,9 @@ bench: setup  ## benchmarks (print measured ratios)
 
 run-trace: setup  ## the main job: TRACE=foot1 SEQUENCE=V102 POLICY=adaptslam MODE=stereo
 	@for t in $(TRACES); do scripts/run-trace.sh "$$t" "$(SEQUENCE)" "$(POLICY)" "$(MODE)" || exit 1; done
+
+images: setup  ## container images (debootstrap base, wheelhouse, app/netem/eval); cached by content hash
+	@scripts/build-images.sh >/dev/null
 
 clean:  ## remove the venv and build artefacts (keeps data/ and results/)
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
