@@ -1,0 +1,39 @@
+"""The device SLAM loop (device.run.run_device) with the edge attached in-process.
+
+Real tracking on euroc-micro, the uploader under a foot1 budget, the edge service behind the
+trace link; after the run the link is drained and every keyframe must be on the edge, and its
+optimised pose merged back as an anchor candidate.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from adaptslam.config import load_config
+from device.run import camera_of, run_device
+from device.uploader import CameraInfo
+from experiments.inproc_edge import InProcEdgeLink
+from sequences import load_sequence
+
+pytestmark = pytest.mark.integration
+
+
+def test_device_loop_with_inproc_edge(tmp_path) -> None:
+    cfg = load_config(None, ["run.sequence=euroc-micro", "run.edge=inproc",
+                             "run.local_mapping_thread=false", "run.max_frames=60",
+                             "link.share=0.01"])
+    seq = load_sequence(cfg.run.sequence)
+    cam, _ = camera_of(seq)
+    link = InProcEdgeLink.from_config(cfg, CameraInfo.from_camera(cam))
+    summary = run_device(cfg, tmp_path, link, None, sequence=seq)
+    link.drain(link.link.now + 10.0)
+    up = link.uploader
+    n_kf = summary["keyframes"]
+    assert summary["tracked"] == summary["processed"] == 60
+    assert n_kf >= 1
+    assert len(up.acked) == n_kf and not up.in_flight          # every keyframe on the edge
+    edge = link.edge.snapshot()
+    assert edge["devices"]["dev0"]["n_kf"] == n_kf and edge["rejected"] == 0
+    assert set(up.edge_poses) == set(up.acked)                 # merged back (K_g,user)
+    assert summary["edge_link"]["uploader"]["sent_msgs"] >= 1
+    assert (tmp_path / "trajectory.txt").exists()
