@@ -66,8 +66,15 @@ def plot_ate_over_time(path: Path, t_s: np.ndarray, err_m: np.ndarray, rmse_m: f
 
 
 def _stage_order(stages: Sequence[str]) -> list[str]:
+    """Table I / DESIGN §8 order first, other stages alphabetically; no derived totals."""
     known = [s for s in LATENCY_STAGES if s in stages]
-    return known + sorted(s for s in stages if s not in LATENCY_STAGES and s not in known)
+    return known + sorted(s for s in stages if s not in LATENCY_STAGES
+                          and s != "local_map_total")
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, **kw)
 
 
 def plot_latency_stages(path: Path, stats: Mapping[str, Mapping[str, float]]) -> Path:
@@ -103,7 +110,7 @@ def plot_link(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]]) -
                 ax.step(t - t0, v / 1e6, style, where="post", lw=1.2, label=label)
         ax.set_ylabel(f"{d}link [Mbit/s]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
+        _legend(ax, loc="upper right")
     ax = axes[2]
     for key, label in (("budget_D", "budget D"), ("used_up", "uploaded")):
         t, v = series.get(key, (np.zeros(0), np.zeros(0)))
@@ -112,7 +119,7 @@ def plot_link(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]]) -
     ax.set_ylabel("per window [kB]")
     ax.set_xlabel("time since run start [s] (senders' wall clocks)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    _legend(ax, loc="upper right")
     return _save(fig, path)
 
 

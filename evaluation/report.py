@@ -162,6 +162,13 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
     values["telemetry_records"] = (len(inp.records), "")
     values["telemetry_malformed"] = (inp.malformed.count, "")
     lat = mt.latency_by_stage(inp.records)
+    if not lat:                       # no telemetry: the device summary's percentiles
+        lat = summary_latency(inp.summary)
+        for stage, st in lat.items():
+            for k, v in st.items():
+                values[f"latency.{stage}.{k}"] = (v, "" if k == "n" else "ms")
+        if lat:
+            notes.append("latency from summary.json (no telemetry)")
     if any(st.get("n") for st in lat.values()):
         files["latency"] = str(plots.plot_latency_stages(out / "latency.png", lat))
     link = _link_series(inp.records)
@@ -189,6 +196,34 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
     atomic_write_text(out / "metrics.json", json.dumps(metrics_json, indent=1, default=float))
     return {"run_id": run_id, "metrics": values, "files": files, "status": status,
             "seconds": time.perf_counter() - t0, "notes": notes}
+
+
+def summary_latency(summary: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Per-stage latency stats (ms) from a device summary.json: latency_ms.tracking,
+    local_mapping.selection_ms / ba_ms; local_map_total = their means summed (std in
+    quadrature)."""
+    out: dict[str, dict[str, float]] = {}
+
+    def take(d: Any) -> dict[str, float] | None:
+        if not isinstance(d, dict) or not d.get("n"):
+            return None
+        return {k: (v if isinstance(v, int) else float(v)) for k, v in d.items()
+                if isinstance(v, int | float) and not isinstance(v, bool)}
+
+    lat_ms = summary.get("latency_ms") if isinstance(summary.get("latency_ms"), dict) else {}
+    lm = summary.get("local_mapping") if isinstance(summary.get("local_mapping"), dict) else {}
+    for stage, d in (("tracking", lat_ms.get("tracking")),
+                     ("local_map_selection", lm.get("selection_ms")),
+                     ("local_ba", lm.get("ba_ms"))):
+        st = take(d)
+        if st:
+            out[stage] = st
+    sel, ba = out.get("local_map_selection"), out.get("local_ba")
+    if sel and ba and "mean" in sel and "mean" in ba:
+        out["local_map_total"] = {"mean": sel["mean"] + ba["mean"],
+                                  "std": float(np.hypot(sel.get("std", 0.0), ba.get("std", 0.0))),
+                                  "n": min(sel["n"], ba["n"])}
+    return out
 
 
 def _int_or_none(v: Any) -> int | None:

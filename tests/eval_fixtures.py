@@ -55,6 +55,11 @@ def write_euroc_like_run(run_dir: Path, gt: PoseArrays, sigma_m: float, seed: in
     (run_dir / "summary.json").write_text(json.dumps({
         "sequence": "V101", "policy": "adaptslam", "mode": "stereo", "trace": "foot1",
         "scale": 1.0, "seed": seed, "frames": len(est), "status": "complete",
+        # the device's own percentiles (device/run.py summary layout)
+        "latency_ms": {"tracking": {"n": len(est), "mean": 30.0, "std": 5.0, "p50": 29.0,
+                                    "p90": 36.0, "p99": 45.0, "max": 60.0}},
+        "local_mapping": {"selection_ms": {"n": 40, "mean": 3.0, "std": 1.0},
+                          "ba_ms": {"n": 40, "mean": 150.0, "std": 40.0}},
     }))
 
 

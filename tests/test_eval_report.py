@@ -49,7 +49,10 @@ def test_ground_truth_found_from_sequence_name(gt, tmp_path: Path) -> None:
     write_euroc_like_run(run, gt, sigma_m=0.01, seed=1)
     res = write_run_report(run, rrd=False)            # gt from summary.json "V101"
     assert res["metrics"]["ate_rmse"][0] == pytest.approx(0.01 * 3 ** 0.5, rel=0.1)
-    assert res["status"] == "complete" and not res["notes"]
+    assert res["status"] == "complete"
+    assert res["notes"] == ["latency from summary.json (no telemetry)"]
+    assert res["metrics"]["latency.local_map_total.mean"] == (153.0, "ms")
+    assert "| local_map_total | 40 | 153 |" in (run / "report.md").read_text()
 
 
 def test_runs_report_table_and_plots(gt, tmp_path: Path, capsys) -> None:
