@@ -50,6 +50,9 @@ def test_rrd_opens_and_holds_blueprint_entities(tmp_path: Path) -> None:
         missing = [e for e in (*BLUEPRINT_ENTITIES, "world/map_points")
                    if e not in entities or e not in temporal]
         assert not missing, f"missing entities {missing} in {sorted(entities)}"
+        for line in str(store.summary()).splitlines():
+            if "static=False" in line:
+                assert "'frame'" in line and "'wall_time'" in line, line
         assert path.stat().st_size < 20e6
     rerun = Path(sys.executable).with_name("rerun")
     out = subprocess.run([str(rerun), "rrd", "stats", str(path)], capture_output=True,
