@@ -1,0 +1,132 @@
+"""`adaptslam sweep` (run the paper's sweeps, resumable) and `adaptslam paper-report`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+DB_NAME = "results.sqlite"
+
+
+def register(subparsers: Any) -> None:
+    """Add the `sweep` and `paper-report` commands."""
+    from experiments.sweeps import SWEEPS
+
+    names = ", ".join(SWEEPS)
+    ps = subparsers.add_parser(
+        "sweep", help="run a sweep reproducing a figure/table of the paper (resumable)",
+        description=(
+            f"Run sweep NAME ({names}; `list` prints them with their run counts). Each run is "
+            "a subprocess `adaptslam run` (fig6: scripts/run-trace.sh through the containers) "
+            "evaluated into the results store under a stable key (hash of its spec); runs "
+            "already complete there are skipped, so an interrupted sweep resumes. Failures are "
+            "stored as incomplete with their error. Trials are seeds 0..N-1, ordered so all "
+            "cells get trial 0 first. Tip: `nice -n 10 adaptslam sweep ...` on a shared box."),
+    )
+    ps.add_argument("name", help=f"sweep name ({names}) or `list`")
+    ps.add_argument("--trials", type=int, default=None, help="trials per cell (default 10)")
+    ps.add_argument("--jobs", type=int, default=2, help="runs at a time (default 2)")
+    ps.add_argument("--sequences", nargs="+", default=None, metavar="SEQ",
+                    help="restrict/replace the sequences (e.g. euroc-micro)")
+    ps.add_argument("--policies", nargs="+", default=None, metavar="P",
+                    help="restrict the policies")
+    ps.add_argument("--max-frames", type=int, default=None,
+                    help="play only the first N frames (a reduced run; reported separately)")
+    ps.add_argument("--edge", choices=("none", "inproc"), default=None,
+                    help="override the edge path of an in-process sweep (default inproc)")
+    ps.add_argument("--max-runs", type=int, default=None, help="stop after this many runs")
+    ps.add_argument("--timeout", type=float, default=3600.0, help="per-run timeout, s")
+    ps.add_argument("--dry-run", action="store_true",
+                    help="print the plan (to run / already complete) and exit")
+    ps.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <results>/{DB_NAME})")
+    ps.add_argument("--no-progress", action="store_true", help="plain lines, no progress bar")
+    ps.set_defaults(func=_sweep)
+
+    pr = subparsers.add_parser(
+        "paper-report", help="results/paper/REPORT.md: our numbers beside the paper's",
+        description=(
+            "From the results store: per sweep, mean/std/95% CI of RMS ATE (Table I: local-map "
+            "latency) per cell, the paper's claims beside ours with a verdict (reproduced / "
+            "direction only / not reproduced / insufficient data; the rule is in the report), "
+            "box plots per policy, and which sequences were real images or renders."),
+    )
+    pr.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <results>/{DB_NAME})")
+    pr.add_argument("--out", type=Path, default=None, help="folder (default <results>/paper)")
+    pr.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
+                    help="only these sweeps")
+    pr.set_defaults(func=_paper_report)
+
+
+def _db(db: Path | None) -> Path:
+    from adaptslam.paths import results_root
+
+    return db if db is not None else results_root() / DB_NAME
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from adaptslam.paths import results_root
+    from evaluation.store import ResultsStore
+    from experiments import runner
+    from experiments.sweeps import SWEEPS, get_sweep
+
+    if args.name == "list":
+        for s in SWEEPS.values():
+            print(f"{s.name:7s} {len(s.expand()):5d} runs (N={s.trials})  {s.title}")
+        return 0
+    if args.jobs < 1:
+        raise ValueError("--jobs must be ≥ 1")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError("--max-frames must be ≥ 1")
+    sweep = get_sweep(args.name)
+    edge = args.edge
+    if edge is not None and sweep.edge == "compose":
+        raise ValueError(f"sweep {sweep.name} runs through the compose testbed; --edge does "
+                         "not apply")
+    specs = sweep.expand(args.trials, tuple(args.sequences) if args.sequences else None,
+                         tuple(args.policies) if args.policies else None, args.max_frames, edge)
+    db = _db(args.db)
+    if args.dry_run:
+        with ResultsStore(db) as st:
+            todo, skip = runner.plan(specs, st, args.max_runs)
+        print(f"sweep {sweep.name}: {len(specs)} runs, {len(skip)} complete, {len(todo)} to run")
+        for s in todo:
+            print(f"  {s.key}  {s.describe()}")
+        return 0
+    try:
+        summary = runner.run_specs(specs, db, results_root() / "sweeps", jobs=args.jobs,
+                                   timeout_s=args.timeout, max_runs=args.max_runs,
+                                   progress=not args.no_progress)
+    except runner.SweepUnavailableError as e:
+        raise ValueError(f"sweep {sweep.name}: {e}") from None
+    done = summary.completed
+    print(f"sweep {sweep.name}: {summary.planned} runs planned, {summary.skipped} already "
+          f"complete, {len(done)} completed now, {len(summary.failed)} failed, "
+          f"{summary.seconds:.0f} s")
+    if done:
+        secs = sorted(o.seconds for o in done)
+        print(f"  per run: mean {sum(secs) / len(secs):.0f} s, max {secs[-1]:.0f} s")
+    for o in summary.failed[:20]:
+        print(f"  FAILED {o.spec.key} {o.spec.describe()}: {o.error}")
+    print(f"  store: {db}; report: adaptslam paper-report --db {db}")
+    return 0 if not summary.failed else 1
+
+
+def _paper_report(args: argparse.Namespace) -> int:
+    from adaptslam.paths import results_root
+    from experiments.paper_report import write_paper_report
+    from experiments.sweeps import get_sweep
+
+    db = _db(args.db)
+    if not db.is_file():
+        raise FileNotFoundError(f"results store {db} does not exist (run a sweep first)")
+    for n in args.sweeps or []:
+        get_sweep(n)
+    out = args.out if args.out is not None else results_root() / "paper"
+    res = write_paper_report(db, out, args.sweeps)
+    print(f"{res['runs']} sweep runs; report {res['report']}")
+    for c in res["claims"]:
+        print(f"  [{c['verdict']}] {c['claim']}")
+    return 0

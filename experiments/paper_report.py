@@ -1,0 +1,300 @@
+"""`write_paper_report(store, out_dir)`: the paper-reproduction report from the results store.
+
+For every sweep (fig2..fig6, table1): a table of our numbers per cell (mean, std, 95% CI over
+trials, N complete / failed), the paper's claims beside ours with a verdict (rule in
+experiments.claims), box plots per policy (evaluation.plots), which sequences were real images
+and which renders on real trajectories, and the failed runs with their errors. Runs are found
+by the spec the runner stored with them (extra_json "spec"), so partial sweeps report what
+exists, with N. Nothing is tuned: the rows are what the runs produced.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adaptslam.paths import atomic_write_text
+from experiments import claims as cl
+from experiments.sweeps import PAPER_SEQUENCES, SWEEPS, Sweep
+
+MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "upload_policy",
+                                 "l_loc", "l_f", "constraint", "share")
+LATENCY_PARTS: tuple[str, ...] = ("latency.local_map_selection.mean", "latency.local_ba.mean")
+
+
+def local_map_latency_ms(metrics: dict[str, float | None]) -> float | None:
+    """Table I metric of one run when the runner did not store `local_map_latency_ms` (from
+    summary.json): latency.local_map_total.mean, else local_map_selection + local_ba means
+    of the telemetry [ms]."""
+    tot = metrics.get("latency.local_map_total.mean")
+    if tot is not None:
+        return float(tot)
+    parts = [metrics.get(k) for k in LATENCY_PARTS]
+    return float(sum(parts)) if all(p is not None for p in parts) else None  # type: ignore[misc]
+
+
+def load_rows(store: Any) -> list[dict[str, Any]]:
+    """Every sweep run in the store: {run_id, status, spec, metrics, error, seconds}."""
+    rows = []
+    for r in store.runs():
+        spec = r["extra"].get("spec")
+        if not isinstance(spec, dict):
+            continue
+        mets = {k: v for k, (v, _) in store.metrics(r["run_id"]).items()}
+        if mets.get(cl.LATENCY_METRIC) is None:
+            mets[cl.LATENCY_METRIC] = local_map_latency_ms(mets)
+        rows.append({"run_id": r["run_id"], "status": r["status"], "spec": spec,
+                     "metrics": mets, "error": r["extra"].get("error"),
+                     "seconds": r["extra"].get("seconds")})
+    return rows
+
+
+def _canon(x: Any) -> str:
+    return json.dumps(x, sort_keys=True, default=str)
+
+
+def _sig(spec: dict[str, Any]) -> tuple[Any, ...]:
+    return tuple(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence")
+
+
+def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]) -> dict[tuple[Any, Any], list[dict]]:
+    """Rows belonging to `sweep`, keyed by variant (max_frames, edge): the row's spec matches
+    one of the sweep's cells in everything but the sequence, and the sequence is one of the
+    sweep's or a stand-in outside the paper's set (e.g. euroc-micro via --sequences)."""
+    from dataclasses import asdict
+
+    cells = {_sig({**asdict(s), "constraint": asdict(s.constraint)})
+             for s in sweep.expand(trials=1)}
+    out: dict[tuple[Any, Any], list[dict]] = defaultdict(list)
+    for r in rows:
+        seq = r["spec"].get("sequence")
+        if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in PAPER_SEQUENCES):
+            out[(r["spec"].get("max_frames"), r["spec"].get("edge"))].append(r)
+    return out
+
+
+def _cell_of(spec: dict[str, Any], drop: tuple[str, ...] = ("policy",)) -> tuple[Any, ...]:
+    keys = ("sequence", "mode", "l_loc", "constraint")
+    return tuple(_canon(spec.get(k)) for k in keys if k not in drop)
+
+
+def _field(spec: dict[str, Any], name: str) -> Any:
+    if name == "bandwidth":
+        c = spec.get("constraint") or {}
+        return float(c["value"]) if c.get("kind") == "bandwidth" else None
+    return spec.get(name)
+
+
+def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]]
+                ) -> list[tuple[list[float], list[float]]]:
+    """(values A, values B) per cell for `claim` from complete rows."""
+    def vals(select: tuple[tuple[str, object], ...], policy: str, drop: tuple[str, ...]
+             ) -> dict[tuple[Any, ...], list[float]]:
+        g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
+        for r in rows:
+            s = r["spec"]
+            if r["status"] != "complete" or s.get("policy") != policy:
+                continue
+            if any(_field(s, k) != v for k, v in select):
+                continue
+            v = r["metrics"].get(claim.metric)
+            if v is not None and np.isfinite(v):
+                g[_cell_of(s, drop)].append(float(v))
+        return g
+
+    if claim.kind == "increase":
+        drop = ("policy", "l_loc")
+        a, b = vals(claim.where, claim.policy, drop), vals(claim.against, claim.baseline, drop)
+    else:   # orbslam3 ignores l_loc (its cells have none): pair it with every l_loc
+        drop = ("policy", "l_loc") if "orbslam3" in (claim.policy, claim.baseline) \
+            else ("policy",)
+        a, b = vals(claim.where, claim.policy, drop), vals(claim.where, claim.baseline, drop)
+    return [(a[k], b[k]) for k in sorted(set(a) & set(b))]
+
+
+def _pct(x: float, kind: str) -> str:
+    if not np.isfinite(x):
+        return "–"
+    return f"{x:.2f}×" if kind == "ratio" else f"{100 * x:+.1f}%"
+
+
+def _num(x: float, d: int = 4) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
+
+
+def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
+    """name → 'real images (euroc)' | 'render on the real trajectory' | 'not available: ...'."""
+    from sequences import load_sequence
+
+    out = {}
+    for n in sorted(set(names)):
+        try:
+            k = load_sequence(n).kind
+            out[n] = "render on the real trajectory + real IMU" if k == "render" \
+                else f"real images ({k})"
+        except Exception as e:  # a report must not die on one missing sequence
+            out[n] = f"not available here ({type(e).__name__}: {str(e)[:120]})"
+    return out
+
+
+def _panel(sweep: Sweep, spec: dict[str, Any]) -> str:
+    c = spec.get("constraint") or {}
+    if sweep.name == "fig3":
+        return f"l_loc={spec.get('l_loc') or 'any'}"
+    if c.get("kind") in ("bandwidth", "trace"):
+        return str(c.get("value") or c.get("trace")).replace(".0", "") + (
+            "Mbps" if c.get("kind") == "bandwidth" else "")
+    return f"{spec['sequence']}-{'V' if spec['mode'] == 'stereo' else 'VI'}"
+
+
+def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, Any]],
+                   out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
+    from evaluation import plots
+
+    metric = cl.LATENCY_METRIC if sweep.name == "table1" else "ate_rmse"
+    unit = "ms" if sweep.name == "table1" else "m"
+    max_frames, edge = variant
+    L = [f"## {sweep.title}", "", f"Sweep `{sweep.name}` ({sweep.role} policy; {sweep.notes}); "
+         f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
+                                     f"**first {max_frames} frames only (reduced run)**") + ".",
+         ""]
+    cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
+    head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean [{unit}] " \
+           f"| std | 95% CI |"
+    L += [head, "|" + "---|" * 10]
+    defined = [s.policy for s in sweep.expand(trials=1)]
+    order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
+    panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
+    for key in sorted(cells, key=lambda k: (k[:-1], order.get(k[-1], 99))):
+        rs = cells[key]
+        s = rs[0]["spec"]
+        ok = [float(r["metrics"][metric]) for r in rs if r["status"] == "complete"
+              and r["metrics"].get(metric) is not None]
+        m, sd, lo, hi = cl.mean_std_ci(ok)
+        con = s["constraint"]
+        cons = con.get("trace") or (f"{con['value']:g} Mbit/s" if con["kind"] == "bandwidth"
+                                   else (f"{con['value']:g} of KFs" if con["kind"] == "fraction"
+                                         else "unlimited"))
+        d = 1 if unit == "ms" else 4
+        L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
+                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
+                 f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] |")
+        if ok:
+            panels[_panel(sweep, s)][s["policy"]] = ok
+    if sweep.name == "table1":
+        L += ["", "Paper, Table I (ms): " + ", ".join(
+            f"{p} {m:.1f}±{s:.1f}" for p, (m, s) in cl.TABLE1_PAPER_MS.items()) + "."]
+    if sweep.name == "fig3" and "l_loc=any" in panels:   # orbslam3: the same in every panel
+        ref = panels.pop("l_loc=any")
+        for g in panels.values():
+            g.update(ref)
+        panels = panels or {"l_loc=any": ref}
+    files = []
+    tag = "" if max_frames is None else f"_mf{max_frames}"
+    for panel, groups in sorted(panels.items()):
+        name = f"{sweep.name}{tag}_{panel}.png".replace("/", "_").replace(" ", "")
+        if sweep.name == "table1":
+            rowsd = {p: (float(np.mean(v)), float(np.std(v))) for p, v in groups.items()}
+            plots.plot_latency_by_policy(out_dir / img_rel / name, rowsd,
+                                         f"{sweep.name} {panel}: local map latency")
+        else:
+            plots.plot_ate_by_policy(out_dir / img_rel / name, groups,
+                                     f"{sweep.name} {panel}: RMS ATE over trials")
+        files.append(f"{img_rel}/{name}")
+    if files:
+        L += [""] + [f"![{f}]({f})" for f in files]
+    L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
+          "|---|---|---|---|---|---|---|"]
+    results = []
+    for c in (c for c in cl.CLAIMS if c.sweep == sweep.name):
+        est = cl.estimate(c.kind, claim_pairs(c, rows))
+        v = cl.verdict(c.kind, c.paper, est)
+        results.append({"sweep": sweep.name, "claim": c.text, "paper": c.paper, "verdict": v,
+                        "ours": None if est is None else est.value,
+                        "ci": None if est is None else (est.lo, est.hi),
+                        "cells": 0 if est is None else est.cells,
+                        "min_trials": 0 if est is None else est.min_trials,
+                        "max_frames": max_frames})
+        if est is None:
+            L.append(f"| {c.text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
+        else:
+            L.append(f"| {c.text} | {_pct(c.paper, c.kind)} | {_pct(est.value, c.kind)} | "
+                     f"[{_pct(est.lo, c.kind)}, {_pct(est.hi, c.kind)}] | {est.cells} | "
+                     f"{est.min_trials} | **{v}** |")
+    failed = [r for r in rows if r["status"] != "complete"]
+    if failed:
+        L += ["", f"### Failed runs ({len(failed)})", ""]
+        for r in failed[:15]:
+            s = r["spec"]
+            L.append(f"- `{r['run_id']}` {s['sequence']} {s['mode']} {s['policy']} seed "
+                     f"{s['seed']}: {str(r['error'] or 'no error recorded')[:300]}")
+        if len(failed) > 15:
+            L.append(f"- … and {len(failed) - 15} more")
+    secs = [float(r["seconds"]) for r in rows if r.get("seconds") and r["status"] == "complete"]
+    if secs:
+        L += ["", f"Wall time per complete run: mean {np.mean(secs):.0f} s, max "
+              f"{np.max(secs):.0f} s over {len(secs)} runs."]
+    return [*L, ""], results
+
+
+def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None = None,
+                       img_rel: str = "img", title: str = "Paper reproduction: AdaptSLAM "
+                       "(INFOCOM 2023) on this testbed") -> dict[str, Any]:
+    """Write out_dir/REPORT.md (+ out_dir/img_rel/*.png). `store` is an
+    evaluation.store.ResultsStore or a path to one. Returns {report, claims, runs}."""
+    from evaluation.store import ResultsStore
+
+    own = not hasattr(store, "runs")
+    st = ResultsStore(store) if own else store
+    try:
+        rows = load_rows(st)
+    finally:
+        if own:
+            st.close()
+    out_dir = Path(out_dir)
+    (out_dir / img_rel).mkdir(parents=True, exist_ok=True)
+    L = [f"# {title}", "", "Generated by `adaptslam paper-report` from the results store; every "
+         "number below is a measured run (N = trials that completed). Relative reductions are "
+         "1 − mean(ATE AdaptSLAM)/mean(ATE baseline) per cell, averaged over cells as the paper "
+         "does. Verdict rule: " + cl.VERDICT_RULE, ""]
+    all_claims: list[dict[str, Any]] = []
+    body: list[str] = []
+    used_seqs: set[str] = set()
+    for name in sweeps or SWEEPS:
+        sweep = SWEEPS[name]
+        variants = sweep_rows(sweep, rows)
+        if not variants:
+            body += [f"## {sweep.title}", "", f"Sweep `{name}`: **not run** (no runs in the "
+                     "store).", ""]
+            all_claims += [{"sweep": name, "claim": c.text, "paper": c.paper,
+                            "verdict": "insufficient data", "ours": None, "ci": None,
+                            "cells": 0, "min_trials": 0, "max_frames": None}
+                           for c in cl.CLAIMS if c.sweep == name]
+            continue
+        for variant in sorted(variants, key=lambda v: (v[0] is not None, v[0] or 0, str(v[1]))):
+            rs = variants[variant]
+            used_seqs |= {r["spec"]["sequence"] for r in rs}
+            sec, res = _sweep_section(sweep, variant, rs, out_dir, img_rel)
+            body += sec
+            all_claims += res
+    L += ["## Summary of claims", "", "| sweep | claim | paper | ours | verdict |",
+          "|---|---|---|---|---|"]
+    for c in all_claims:
+        kind = next(x.kind for x in cl.CLAIMS if x.text == c["claim"])
+        ours = "–" if c["ours"] is None else _pct(c["ours"], kind)
+        mf = "" if c["max_frames"] is None else f" (first {c['max_frames']} frames)"
+        L.append(f"| {c['sweep']}{mf} | {c['claim']} | {_pct(c['paper'], kind)} | {ours} | "
+                 f"{c['verdict']} |")
+    L += ["", "## Sequences used", ""]
+    L += [f"- {n}: {k}" for n, k in sequence_kinds(used_seqs).items()] or ["- none yet"]
+    L += ["", *body]
+    path = out_dir / "REPORT.md"
+    atomic_write_text(path, "\n".join(L) + "\n")
+    return {"report": str(path), "claims": all_claims, "runs": len(rows)}

@@ -1,0 +1,384 @@
+"""Run sweeps: resumable (skips run keys complete in the results store), `jobs` runs at a time,
+each run a subprocess (`adaptslam run` for in-process/no-edge runs, `scripts/run-trace.sh` for
+the compose testbed), a per-run timeout, evaluation into the store under the run key, failures
+stored as `incomplete` with their error (never dropped), a rich progress bar with ETA.
+
+Run folders: <results>/sweeps/<run key>/ (config.yaml, device out files, stdout/stderr logs,
+report.md, metrics.json).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from adaptslam.paths import PROJECT_ROOT, atomic_write_text, cache_root
+from experiments.sweeps import UNLIMITED_MBPS, RunSpec
+
+DEFAULT_TIMEOUT_S = 3600.0
+RUN_TRACE_SCRIPT = PROJECT_ROOT / "scripts" / "run-trace.sh"
+_EVAL_LOCK = threading.Lock()       # matplotlib/pyplot is not thread-safe: evaluate one at a time
+
+
+class SweepUnavailableError(RuntimeError):
+    """A sweep cannot run on this machine (e.g. fig6 without Docker/compose); says why."""
+
+
+@dataclass
+class RunOutcome:
+    """What happened to one spec."""
+
+    spec: RunSpec
+    status: str                     # complete | incomplete | skipped
+    seconds: float = 0.0
+    error: str | None = None
+    ate_rmse: float | None = None
+    run_dir: Path | None = None
+
+
+@dataclass
+class SweepSummary:
+    """Counts and timings of one `run_sweep` call."""
+
+    planned: int = 0
+    skipped: int = 0
+    outcomes: list[RunOutcome] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def completed(self) -> list[RunOutcome]:
+        return [o for o in self.outcomes if o.status == "complete"]
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        return [o for o in self.outcomes if o.status != "complete"]
+
+
+# ------------------------------------------------------------------ specs → configs ------
+def constant_trace(mbps: float) -> Path:
+    """A constant-capacity CSV trace (t_s,mbps; one interval, looped by the link) in the cache."""
+    p = cache_root() / "traces" / f"const-{mbps:g}mbps.csv"
+    if not p.is_file():
+        atomic_write_text(p, f"t_s,mbps\n0,{mbps:g}\n")
+    return p
+
+
+def spec_overrides(spec: RunSpec) -> list[str]:
+    """`section.field=value` config overrides realising `spec` (adaptslam.config)."""
+    c = spec.constraint
+    edge = "inproc" if spec.edge == "compose" else spec.edge
+    ov = [f"run.sequence={spec.sequence}", f"run.mode={spec.mode}",
+          f"run.policy={spec.local_policy}", f"run.edge={edge}", f"run.seed={spec.seed}",
+          f"selection.seed={spec.seed}", f"upload.policy={spec.upload_policy}",
+          f"link.share={spec.share}"]
+    if spec.max_frames is not None:
+        ov.append(f"run.max_frames={spec.max_frames}")
+    if spec.l_loc is not None:
+        suffix = "stereo" if spec.mode == "stereo" else "inertial"
+        ov += [f"selection.l_loc_{suffix}={spec.l_loc}", f"selection.l_f_{suffix}={spec.l_f}"]
+    if c.kind == "trace":
+        trace = str(c.trace)
+    elif c.kind == "bandwidth":
+        trace = str(constant_trace(float(c.value or 0.0)))
+    else:
+        trace = str(constant_trace(UNLIMITED_MBPS))
+    ov += [f"link.up_trace={trace}", f"link.down_trace={trace}"]
+    if c.kind == "fraction":
+        ov.append(f"upload.kf_fraction={c.value}")
+    return ov
+
+
+def spec_config(spec: RunSpec) -> dict[str, Any]:
+    """The validated config of `spec` as a nested dict (ConfigError names a missing field)."""
+    from adaptslam.config import config_from_dict
+
+    return config_from_dict({}, spec_overrides(spec)).to_dict()
+
+
+def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
+    """Results-store run row fields for `spec` (columns + extra_json keys)."""
+    return {"run_id": spec.key, "sequence": spec.sequence, "policy": spec.policy,
+            "mode": spec.mode, "trace": spec.trace_name, "seed": spec.seed,
+            "spec": spec.spec_dict(), "cell_key": spec.cell_key, "sweep": sweep or spec.sweep}
+
+
+# ------------------------------------------------------------------ planning ------------
+def completed_keys(store: Any, keys: Sequence[str] | None = None) -> set[str]:
+    """Run keys already `complete` in the results store (evaluation.store.ResultsStore)."""
+    rows = store.runs(list(keys), status="complete") if keys else store.runs(status="complete")
+    return {r["run_id"] for r in rows}
+
+
+def plan(specs: Sequence[RunSpec], store: Any, max_runs: int | None = None
+         ) -> tuple[list[RunSpec], list[RunSpec]]:
+    """(to run, already complete). `max_runs` caps the runs to do (after skipping)."""
+    done = set()
+    keys = [s.key for s in specs]
+    for i in range(0, len(keys), 500):          # SQLite variable limit
+        done |= completed_keys(store, keys[i:i + 500])
+    todo = [s for s in specs if s.key not in done]
+    skip = [s for s in specs if s.key in done]
+    if max_runs is not None:
+        todo = todo[:max(0, max_runs)]
+    return todo, skip
+
+
+# ------------------------------------------------------------------ execution -----------
+def device_command(spec: RunSpec, cfg_path: Path, out_dir: Path) -> list[str]:
+    """`adaptslam run` for one spec (the config file carries every setting)."""
+    return [sys.executable, "-m", "adaptslam.cli", "run", "--config", str(cfg_path),
+            "--out", str(out_dir)]
+
+
+def compose_available() -> str | None:
+    """None if the compose testbed can run here, else the reason it cannot."""
+    if not RUN_TRACE_SCRIPT.is_file():
+        return f"{RUN_TRACE_SCRIPT.relative_to(PROJECT_ROOT)} is missing (containers not built)"
+    if shutil.which("docker") is None:
+        return "the docker command is not installed"
+    try:
+        r = subprocess.run(["docker", "info", "--format", "{{.ServerVersion}}"],
+                           capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError) as e:
+        return f"docker info failed: {e}"
+    if r.returncode != 0:
+        return f"the Docker engine is not reachable: {r.stderr.strip()[:200]}"
+    return None
+
+
+def compose_command(spec: RunSpec, out_dir: Path) -> tuple[list[str], dict[str, str]]:
+    """scripts/run-trace.sh with the spec in its environment (TRACE SEQUENCE POLICY MODE ...)."""
+    env = dict(os.environ, TRACE=str(spec.constraint.trace), SEQUENCE=spec.sequence,
+               POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=spec.key,
+               OUT_DIR=str(out_dir), SHARE=str(spec.share))
+    if spec.max_frames is not None:
+        env["MAX_FRAMES"] = str(spec.max_frames)
+    return ["bash", str(RUN_TRACE_SCRIPT)], env
+
+
+def run_subprocess(cmd: list[str], log_dir: Path, timeout_s: float,
+                   env: dict[str, str] | None = None) -> tuple[int | None, str]:
+    """Run `cmd` in its own process group, stdout/stderr to log_dir; kill the group on timeout.
+    Returns (exit code or None on timeout, last stderr lines)."""
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / "stdout.log", "wb") as out, open(log_dir / "stderr.log", "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=PROJECT_ROOT, env=env,
+                                start_new_session=True)
+        try:
+            rc: int | None = proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            _kill_group(proc)
+            rc = None
+        except BaseException:
+            _kill_group(proc)
+            raise
+    tail = (log_dir / "stderr.log").read_text(errors="replace").strip().splitlines()[-8:]
+    return rc, "\n".join(tail)
+
+
+def _kill_group(proc: subprocess.Popen[bytes]) -> None:
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=10)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def record_failure(db: Path, spec: RunSpec, error: str, run_dir: Path | None,
+                   seconds: float, config: dict[str, Any] | None = None) -> None:
+    """Store `spec` as an incomplete run with its error."""
+    from evaluation.store import ResultsStore
+
+    meta = store_meta(spec)
+    meta.update(status="incomplete", error=error, seconds=seconds, config=config or {},
+                run_dir=str(run_dir) if run_dir else None)
+    with _EVAL_LOCK, ResultsStore(db) as st:
+        st.add_run(meta)
+
+
+def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
+                 device_dir: Path | None = None) -> tuple[str, float | None, str | None]:
+    """Evaluate the device out dir into the store under spec.key. Returns (status, ATE, error):
+    a run is complete only with a finite RMS ATE."""
+    from evaluation.report import write_run_report
+    from evaluation.store import ResultsStore
+
+    with _EVAL_LOCK:
+        res = write_run_report(device_dir or run_dir, out_dir=run_dir, db=db, run_id=spec.key,
+                               rrd=False)
+        ate = res["metrics"].get("ate_rmse", (None, ""))[0]
+        ok = ate is not None and res["status"] == "complete"
+        err = None if ok else ("; ".join(res.get("notes") or [])
+                               or f"device status {res['status']}")
+        # write_run_report stores only its own columns: re-add the row with the spec fields
+        with ResultsStore(db) as st:
+            row, mets = st.get_run(spec.key), st.metrics(spec.key)
+            mets.update(summary_metrics(device_dir or run_dir))
+            meta = {**row["extra"], **store_meta(spec), "config": row["config"],
+                    "run_dir": row["run_dir"], "scale": row["scale"], "seconds": seconds,
+                    "status": "complete" if ok else "incomplete"}
+            if err:
+                meta["error"] = err
+            st.add_run(meta)
+            st.add_metrics(spec.key, mets)
+    return ("complete", float(ate), None) if ok else ("incomplete", None, err)
+
+
+def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
+    """Metrics from the device's summary.json (present with or without telemetry.jsonl):
+    local_map_latency_ms = mean local-map selection + mean local BA per keyframe (Table I),
+    and the run's tracking/keyframe/speed counters."""
+    import json
+
+    p = device_dir / "summary.json"
+    if not p.is_file():
+        return {}
+    try:
+        s = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
+    out: dict[str, tuple[float | None, str]] = {}
+    lm = s.get("local_mapping") or {}
+    sel, ba = (lm.get("selection_ms") or {}).get("mean"), (lm.get("ba_ms") or {}).get("mean")
+    if sel is not None and ba is not None:
+        out["local_map_latency_ms"] = (float(sel) + float(ba), "ms")
+    for k, v in (("local_map_selection_ms", sel), ("local_ba_ms", ba)):
+        out[f"summary.{k}"] = (None if v is None else float(v), "ms")
+    for k, unit in (("tracked_ratio", ""), ("keyframes", "keyframes"), ("fps", "frames/s"),
+                    ("wall_s", "s"), ("dropped", "frames"), ("lost", "frames")):
+        if isinstance(s.get(k), int | float):
+            out[f"summary.{k}"] = (float(s[k]), unit)
+    for k in ("mean_local", "mean_fixed", "errors"):
+        if isinstance(lm.get(k), int | float):
+            out[f"summary.local_mapping.{k}"] = (float(lm[k]), "")
+    return out
+
+
+def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOutcome:
+    """Run one spec end to end: config → subprocess → evaluation → store row."""
+    t0 = time.monotonic()
+    run_dir = runs_root / spec.key
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    cfg: dict[str, Any] | None = None
+    try:
+        cfg = spec_config(spec)
+        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=True))
+        atomic_write_text(run_dir / "spec.yaml", yaml.safe_dump(
+            {"key": spec.key, "sweep": spec.sweep, **spec.spec_dict()}, sort_keys=True))
+        if spec.edge == "compose":
+            cmd, env = compose_command(spec, run_dir / "device")
+        else:
+            cmd, env = device_command(spec, run_dir / "config.yaml", run_dir / "device"), None
+        rc, tail = run_subprocess(cmd, run_dir, timeout_s, env)
+        secs = time.monotonic() - t0
+        if rc is None:
+            err = f"timed out after {timeout_s:.0f} s"
+        elif rc != 0:
+            err = f"exit code {rc}: {tail[-600:]}"
+        else:
+            err = None
+        if err is not None:
+            record_failure(db, spec, err, run_dir, secs, cfg)
+            return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
+        status, ate, err = evaluate_run(db, spec, run_dir, secs, run_dir / "device")
+        return RunOutcome(spec, status, time.monotonic() - t0, err, ate, run_dir)
+    except Exception as e:  # any failure is recorded, never dropped
+        secs = time.monotonic() - t0
+        err = f"{type(e).__name__}: {e}"
+        record_failure(db, spec, err, run_dir, secs, cfg)
+        return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
+
+
+def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int = 1,
+              timeout_s: float = DEFAULT_TIMEOUT_S, max_runs: int | None = None,
+              progress: bool = True, executor: Callable[..., RunOutcome] = execute
+              ) -> SweepSummary:
+    """Run every spec not yet complete in the store at `db`, `jobs` at a time."""
+    from evaluation.store import ResultsStore
+
+    t0 = time.monotonic()
+    if any(s.edge == "compose" for s in specs):
+        why = compose_available()
+        if why:
+            raise SweepUnavailableError(f"the compose testbed cannot run: {why}; build it with "
+                                   "`make images` (issue 8) or run the in-process sweeps")
+    with ResultsStore(db) as st:
+        todo, skip = plan(specs, st, max_runs)
+    summary = SweepSummary(planned=len(specs), skipped=len(skip))
+    if not todo:
+        summary.seconds = time.monotonic() - t0
+        return summary
+    bar = _Progress(len(todo), progress)
+    with bar, ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        futs = {pool.submit(executor, s, db, runs_root, timeout_s): s for s in todo}
+        try:
+            for f in as_completed(futs):
+                o = f.result()
+                summary.outcomes.append(o)
+                bar.advance(o)
+        except KeyboardInterrupt:
+            for f in futs:
+                f.cancel()
+            raise
+    summary.seconds = time.monotonic() - t0
+    return summary
+
+
+class _Progress:
+    """rich progress bar with ETA (plain lines when disabled or not a terminal)."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled, self.done, self.failed = total, enabled, 0, 0
+        self._p: Any = None
+
+    def __enter__(self) -> _Progress:
+        if self.enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._p = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
+                               TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
+                               TextColumn("ETA"), TimeRemainingColumn())
+            self._p.start()
+            self._task = self._p.add_task("sweep", total=self.total, info="")
+        return self
+
+    def advance(self, o: RunOutcome) -> None:
+        self.done += 1
+        self.failed += o.status != "complete"
+        ate = f"ATE {o.ate_rmse:.3f} m" if o.ate_rmse is not None else f"FAILED: {o.error}"
+        line = f"[{self.done}/{self.total}] {o.spec.describe()} {o.seconds:.0f} s {ate}"
+        if self._p is not None:
+            self._p.console.print(line[:300], markup=False, highlight=False)
+            self._p.update(self._task, advance=1, info=f"{self.failed} failed")
+        else:
+            print(line[:300], flush=True)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._p is not None:
+            self._p.stop()

@@ -1,0 +1,239 @@
+"""Declarative sweeps reproducing the paper's evaluation (AdaptSLAM, INFOCOM 2023, §VIII).
+
+A `Sweep` is a grid (sequences × modes × local-map sizes × upload constraints × policies ×
+trials); `Sweep.expand()` turns it into `RunSpec`s. Every RunSpec has a stable `key` (hash of
+everything that determines the run, *not* the sweep name), so a run shared by two sweeps (e.g.
+fig2's V102 stereo cell and table1) runs once, and a rerun skips keys already complete in the
+results store. `seed` = trial index (0..N-1).
+
+Which policy the sweep varies (`role`):
+  local   the policy builds the local map (K_loc, K_fixed bounded by l_loc, l_f); every keyframe
+          is uploaded over an unlimited link (paper §VIII-A "local map construction").
+  upload  the policy picks the keyframes to upload under the constraint; the local map is
+          ORB-SLAM3's default (paper §VIII-A "global map construction").
+  both    the policy does both (paper §VIII-B, real network traces).
+
+Bandwidths (fig5) are the link's raw capacity in Mbit/s; SLAM may use `share` of it
+(`link.share`, DESIGN §5): our keyframe messages are ~50 KB (features, not images), so at the
+documented share 0.01 the budget D = capacity × window × share binds at the paper's 80/40
+Mbit/s the way the paper's larger keyframes did. "Unlimited" is a constant 10^6 Mbit/s link.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+KEY_VERSION = 1                     # bump when RunSpec semantics change (invalidates keys)
+DEFAULT_TRIALS = 10
+DEFAULT_SHARE = 0.01                # share of the raw link capacity SLAM may use
+UNLIMITED_MBPS = 1e6
+PAPER_SEQUENCES: tuple[str, ...] = ("V101", "V102", "V103", "room1", "room6")
+ALL_POLICIES: tuple[str, ...] = ("random", "drop_oldest", "orbbuf", "bruteforce", "orbslam3",
+                                 "adaptslam")
+BANDWIDTH_POLICIES: tuple[str, ...] = ("random", "drop_oldest", "orbbuf", "adaptslam")
+Role = Literal["local", "upload", "both"]
+Edge = Literal["none", "inproc", "compose"]
+
+
+@dataclass(frozen=True)
+class ModeSpec:
+    """A SLAM mode with its local-map bounds: l_loc keyframes, l_f anchors (paper §VIII-A)."""
+
+    mode: str                       # "stereo" (V-SLAM) | "stereo-inertial" (VI-SLAM)
+    l_loc: int
+    l_f: int
+
+    @property
+    def short(self) -> str:
+        return "V" if self.mode == "stereo" else "VI"
+
+
+STEREO = ModeSpec("stereo", 10, 9)
+INERTIAL = ModeSpec("stereo-inertial", 25, 10)
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """Upload constraint. kind: unlimited | fraction (upload at most `value` of all keyframes,
+    config `upload.kf_fraction`) | bandwidth (constant `value` Mbit/s raw link) | trace (a
+    catalogue trace, e.g. foot1, through the testbed)."""
+
+    kind: Literal["unlimited", "fraction", "bandwidth", "trace"]
+    value: float | None = None
+    trace: str | None = None
+
+    @property
+    def label(self) -> str:
+        if self.kind == "unlimited":
+            return "unlimited"
+        if self.kind == "fraction":
+            return f"{self.value:g} of keyframes"
+        if self.kind == "bandwidth":
+            return f"{self.value:g} Mbit/s"
+        return str(self.trace)
+
+
+UNLIMITED = Constraint("unlimited")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One device run. `policy` is the compared policy; local_policy/upload_policy what runs."""
+
+    sequence: str
+    mode: str
+    policy: str
+    local_policy: str
+    upload_policy: str
+    l_loc: int | None               # None: the policy ignores the bound (orbslam3)
+    l_f: int | None
+    constraint: Constraint
+    share: float
+    edge: str
+    seed: int
+    max_frames: int | None = None
+    sweep: str = field(default="", compare=False)
+
+    def spec_dict(self, with_seed: bool = True) -> dict[str, object]:
+        """Everything that determines the run (not the sweep name)."""
+        d = asdict(self)
+        d.pop("sweep")
+        if not with_seed:
+            d.pop("seed")
+        d["key_version"] = KEY_VERSION
+        return d
+
+    @property
+    def key(self) -> str:
+        """Stable run key: 'r' + 16 hex of sha256 over the canonical JSON spec."""
+        return "r" + _digest(self.spec_dict())
+
+    @property
+    def cell_key(self) -> str:
+        """Key of the cell (all trials of the same spec): 'c' + 16 hex, seed excluded."""
+        return "c" + _digest(self.spec_dict(with_seed=False))
+
+    @property
+    def trace_name(self) -> str:
+        """Trace column of the results store: foot1, const-80mbps, unlimited, fraction-0.5."""
+        c = self.constraint
+        if c.kind == "trace":
+            return str(c.trace)
+        if c.kind == "bandwidth":
+            return f"const-{c.value:g}mbps"
+        if c.kind == "fraction":
+            return f"fraction-{c.value:g}"
+        return "unlimited"
+
+    def describe(self) -> str:
+        ll = "" if self.l_loc is None else f" l_loc={self.l_loc} l_f={self.l_f}"
+        mf = "" if self.max_frames is None else f" max_frames={self.max_frames}"
+        return (f"{self.sequence} {self.mode} {self.policy}{ll} [{self.constraint.label}]"
+                f" seed={self.seed}{mf}")
+
+
+def _digest(d: dict[str, object]) -> str:
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A grid of runs reproducing one figure/table of the paper."""
+
+    name: str
+    title: str
+    role: Role
+    sequences: tuple[str, ...]
+    modes: tuple[ModeSpec, ...]
+    policies: tuple[str, ...]
+    constraints: tuple[Constraint, ...] = (UNLIMITED,)
+    l_locs: tuple[int, ...] | None = None       # override ModeSpec.l_loc (fig3)
+    edge: Edge = "inproc"
+    share: float = DEFAULT_SHARE
+    trials: int = DEFAULT_TRIALS
+    notes: str = ""
+
+    def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
+               policies: tuple[str, ...] | None = None, max_frames: int | None = None,
+               edge: str | None = None) -> list[RunSpec]:
+        """All run specs, ordered trial-major (every cell gets trial 0 before any trial 1), so
+        a partial sweep covers all cells with few trials first. Duplicate keys removed."""
+        n = self.trials if trials is None else trials
+        if n < 1:
+            raise ValueError(f"sweep {self.name}: trials must be ≥ 1, got {n}")
+        seqs = self.sequences if sequences is None else tuple(sequences)
+        pols = self.policies if policies is None else tuple(policies)
+        unknown = [p for p in pols if p not in ALL_POLICIES]
+        if unknown:
+            raise ValueError(f"sweep {self.name}: unknown policies {unknown} "
+                             f"(known: {', '.join(ALL_POLICIES)})")
+        if not seqs or not pols:
+            raise ValueError(f"sweep {self.name}: no sequences or policies selected")
+        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge)]
+        out: list[RunSpec] = []
+        seen: set[str] = set()
+        for trial in range(n):
+            for c in cells:
+                s = replace(c, seed=trial)
+                if s.key not in seen:
+                    seen.add(s.key)
+                    out.append(s)
+        return out
+
+    def _cells(self, seqs: tuple[str, ...], pols: tuple[str, ...], max_frames: int | None,
+               edge: str) -> list[RunSpec]:
+        cells = []
+        for seq in seqs:
+            for ms in self.modes:
+                for l_loc in self.l_locs or (ms.l_loc,):
+                    for con in self.constraints:
+                        for pol in pols:
+                            cells.append(self._spec(seq, ms, l_loc, con, pol, max_frames, edge))
+        return cells
+
+    def _spec(self, seq: str, ms: ModeSpec, l_loc: int, con: Constraint, pol: str,
+              max_frames: int | None, edge: str) -> RunSpec:
+        local = pol if self.role in ("local", "both") else "orbslam3"
+        upload = pol if self.role in ("upload", "both") else "orbslam3"
+        bounded = local != "orbslam3"
+        return RunSpec(sequence=seq, mode=ms.mode, policy=pol, local_policy=local,
+                       upload_policy=upload, l_loc=l_loc if bounded else None,
+                       l_f=min(ms.l_f, l_loc - 1) if bounded else None, constraint=con,
+                       share=self.share, edge=edge, seed=0, max_frames=max_frames,
+                       sweep=self.name)
+
+
+SWEEPS: dict[str, Sweep] = {s.name: s for s in (
+    Sweep("fig2", "Fig. 2: RMS ATE of 6 local-map policies (V: l_loc=10, l_f=9; VI: 25, 10)",
+          "local", PAPER_SEQUENCES, (STEREO, INERTIAL), ALL_POLICIES,
+          notes="local map bounded, every keyframe uploaded over an unlimited link"),
+    Sweep("fig3", "Fig. 3: RMS ATE vs local-map size l_loc (EuRoC V102, V-SLAM, l_f=9)",
+          "local", ("V102",), (STEREO,), ALL_POLICIES, l_locs=(10, 15, 20, 25, 30),
+          notes="orbslam3 ignores l_loc (one cell)"),
+    Sweep("fig4", "Fig. 4: RMS ATE with half of all keyframes uploaded (global map)",
+          "upload", PAPER_SEQUENCES, (STEREO, INERTIAL), ALL_POLICIES,
+          constraints=(Constraint("fraction", 0.5),),
+          notes="local map = ORB-SLAM3 default; upload policy under upload.kf_fraction=0.5"),
+    Sweep("fig5", "Fig. 5: RMS ATE vs available bandwidth (EuRoC V102, V-SLAM)",
+          "upload", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=(UNLIMITED, *(Constraint("bandwidth", b) for b in (160, 80, 40, 20))),
+          notes=f"constant link, SLAM share {DEFAULT_SHARE}; local map = ORB-SLAM3 default"),
+    Sweep("fig6", "Fig. 6: RMS ATE under 4G pedestrian traces (EuRoC V102, testbed)",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          edge="compose", notes="device/netem/edge containers (scripts/run-trace.sh)"),
+    Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
+          "local", ("V102",), (STEREO,), ALL_POLICIES,
+          notes="same runs as fig2's V102 stereo cells"),
+)}
+
+
+def get_sweep(name: str) -> Sweep:
+    """The sweep called `name` (ValueError listing the known names otherwise)."""
+    if name not in SWEEPS:
+        raise ValueError(f"unknown sweep {name!r} (known: {', '.join(SWEEPS)})")
+    return SWEEPS[name]

@@ -1,0 +1,77 @@
+"""Paper report from store rows with known values: statistics, verdict rule, files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluation.store import ResultsStore
+from experiments import claims as cl
+from experiments.paper_report import write_paper_report
+from experiments.runner import store_meta
+from experiments.sweeps import get_sweep
+
+ATE = {"adaptslam": 0.30, "random": 1.00, "drop_oldest": 0.10, "orbbuf": 0.35}
+
+
+def _fill(db: Path, jitter: float = 0.0) -> None:
+    specs = get_sweep("fig2").expand(trials=3, sequences=("V101", "V102"),
+                                     policies=tuple(ATE))
+    rng = np.random.default_rng(1)
+    with ResultsStore(db) as st:
+        for s in specs:
+            if s.mode != "stereo":
+                continue
+            rid = st.add_run({**store_meta(s), "status": "complete", "seconds": 12.0})
+            v = ATE[s.policy] * (1 + jitter * rng.standard_normal())
+            st.add_metrics(rid, {"ate_rmse": (v, "m"), "local_map_latency_ms": (
+                {"adaptslam": 160.0, "drop_oldest": 140.0}.get(s.policy, 130.0), "ms")})
+        bad = specs[-1]
+        st.add_run({**store_meta(bad), "status": "incomplete", "error": "tracking lost"})
+
+
+def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
+    db = tmp_path / "r.sqlite"
+    _fill(db)
+    res = write_paper_report(db, tmp_path / "paper", sweeps=["fig2", "fig5"])
+    by = {c["claim"]: c for c in res["claims"]}
+    r = by["Fig. 2: AdaptSLAM vs Random, RMS ATE, avg over sequences (V+VI)"]
+    assert r["ours"] == pytest.approx(0.70) and r["verdict"] == "reproduced"
+    assert r["cells"] == 2 and r["min_trials"] == 3
+    d = by["Fig. 2: AdaptSLAM vs DropOldest"]
+    assert d["ours"] == pytest.approx(1 - 0.3 / 0.1) and d["verdict"] == "not reproduced"
+    o = by["Fig. 2: AdaptSLAM vs ORBBuf"]          # +14% vs paper 42% ± 50% = [21%, 63%]
+    assert o["ours"] == pytest.approx(1 - 0.30 / 0.35) and o["verdict"] == "direction only"
+    assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig5")
+    md = Path(res["report"]).read_text()
+    assert "| V101 | stereo | 10 | unlimited | adaptslam | 3 | 0 | 0.3000 |" in md
+    assert "tracking lost" in md and "not run" in md
+    assert "V101: not available here" in md or "V101: real" in md or "V101: render" in md
+    pngs = sorted(p.name for p in (tmp_path / "paper" / "img").iterdir())
+    assert pngs == ["fig2_V101-V.png", "fig2_V102-V.png"]
+
+
+def test_ci_from_noisy_trials_contains_the_truth(tmp_path: Path) -> None:
+    db = tmp_path / "r.sqlite"
+    _fill(db, jitter=0.05)
+    res = write_paper_report(db, tmp_path / "p", sweeps=["fig2"])
+    r = next(c for c in res["claims"] if "Random" in c["claim"])
+    lo, hi = r["ci"]
+    assert lo < r["ours"] < hi and lo < 0.70 < hi
+
+
+def test_verdict_edges() -> None:
+    e = cl.Estimate(0.30, 0.25, 0.35, 3, 10)
+    assert cl.verdict("reduction", 0.42, e) == "reproduced"        # 0.35 ≥ 0.21
+    assert cl.verdict("reduction", 0.78, e) == "direction only"    # 0.35 < 0.39
+    assert cl.verdict("reduction", -0.2, e) == "not reproduced"
+    assert cl.verdict("reduction", 0.3, cl.Estimate(0.3, 0.2, 0.4, 1, 1)) == "insufficient data"
+    assert cl.verdict("ratio", 3.4, cl.Estimate(2.0, 1.8, 2.2, 1, 5)) == "reproduced"  # ≥1.7
+    assert cl.verdict("ratio", 3.4, cl.Estimate(0.9, 0.8, 1.0, 1, 5)) == "not reproduced"
+    m, s, lo, hi = cl.mean_std_ci([1.0, 2.0, 3.0])
+    assert hi == pytest.approx(4 - lo)
+    assert (m, s) == (2.0, 1.0) and lo == pytest.approx(2 - 4.302653 / np.sqrt(3), rel=1e-5)
+    assert cl.estimate("ratio", [([2.0, 2.0], [1.0, 1.0])]).value == pytest.approx(2.0)
+    assert cl.estimate("reduction", []) is None

@@ -1,0 +1,149 @@
+"""Sweep expansion, stable run keys, config realisation and resumable planning."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from adaptslam.config import ConfigError
+from evaluation.store import ResultsStore
+from experiments import runner
+from experiments.sweeps import (
+    ALL_POLICIES,
+    PAPER_SEQUENCES,
+    SWEEPS,
+    Constraint,
+    RunSpec,
+    get_sweep,
+)
+
+
+def test_expansion_counts_match_the_paper_grid() -> None:
+    # fig2: 5 sequences × 2 modes × 6 policies × N
+    assert len(get_sweep("fig2").expand(trials=10)) == 5 * 2 * 6 * 10
+    # fig3: 5 l_loc × 5 bounded policies + orbslam3 (ignores l_loc: one cell) per trial
+    assert len(get_sweep("fig3").expand(trials=3)) == (5 * 5 + 1) * 3
+    assert len(get_sweep("fig4").expand(trials=2)) == 5 * 2 * 6 * 2
+    # fig5: 5 bandwidths (∞,160,80,40,20) × 4 policies
+    assert len(get_sweep("fig5").expand(trials=1)) == 5 * 4
+    assert len(get_sweep("fig6").expand(trials=1)) == 3 * 4
+    assert len(get_sweep("table1").expand(trials=1)) == 6
+    assert set(get_sweep("fig2").expand(trials=1)[0].__dict__) >= {"l_loc", "l_f", "seed"}
+
+
+def test_modes_policies_and_constraints() -> None:
+    fig2 = get_sweep("fig2").expand(trials=1)
+    assert {s.sequence for s in fig2} == set(PAPER_SEQUENCES)
+    assert {s.policy for s in fig2} == set(ALL_POLICIES)
+    v = next(s for s in fig2 if s.mode == "stereo" and s.policy == "adaptslam")
+    vi = next(s for s in fig2 if s.mode == "stereo-inertial" and s.policy == "adaptslam")
+    assert (v.l_loc, v.l_f, vi.l_loc, vi.l_f) == (10, 9, 25, 10)
+    assert v.local_policy == "adaptslam" and v.upload_policy == "orbslam3"
+    fig5 = get_sweep("fig5").expand(trials=1)
+    assert {s.constraint.value for s in fig5} == {None, 160, 80, 40, 20}
+    assert all(s.local_policy == "orbslam3" and s.upload_policy == s.policy for s in fig5)
+    fig6 = get_sweep("fig6").expand(trials=1)
+    assert {s.constraint.trace for s in fig6} == {"foot1", "foot3", "foot5"}
+    assert all(s.edge == "compose" and s.local_policy == s.policy for s in fig6)
+
+
+def test_trials_are_seeds_and_trial_major() -> None:
+    specs = get_sweep("table1").expand(trials=3)
+    assert [s.seed for s in specs] == [0] * 6 + [1] * 6 + [2] * 6
+    assert len({s.key for s in specs}) == 18
+    assert len({s.cell_key for s in specs}) == 6
+
+
+def test_keys_are_stable_and_shared_across_sweeps() -> None:
+    a = get_sweep("fig2").expand(trials=2, sequences=("V102",), policies=("adaptslam",))
+    b = get_sweep("fig2").expand(trials=2, sequences=("V102",), policies=("adaptslam",))
+    assert [s.key for s in a] == [s.key for s in b]
+    # the key is a pure function of the spec (not of the process): pinned value
+    s = RunSpec("V102", "stereo", "adaptslam", "adaptslam", "orbslam3", 10, 9,
+                Constraint("unlimited"), 0.01, "inproc", 0)
+    assert s.key == RunSpec("V102", "stereo", "adaptslam", "adaptslam", "orbslam3", 10, 9,
+                            Constraint("unlimited"), 0.01, "inproc", 0, sweep="other").key
+    assert re.fullmatch(r"r[0-9a-f]{16}", s.key)
+    assert s.key != RunSpec("V102", "stereo", "adaptslam", "adaptslam", "orbslam3", 10, 9,
+                            Constraint("unlimited"), 0.01, "inproc", 1).key
+    # table1 = fig2's V102 stereo cells: the same keys, so they run once
+    t1 = {s.key for s in get_sweep("table1").expand(trials=2)}
+    f2 = {s.key for s in get_sweep("fig2").expand(trials=2) if s.sequence == "V102"
+          and s.mode == "stereo"}
+    assert t1 == f2
+    # reduced runs (max_frames) are different runs
+    mf = get_sweep("table1").expand(trials=2, max_frames=50)
+    assert not t1 & {s.key for s in mf}
+
+
+def test_bad_selection_is_rejected() -> None:
+    with pytest.raises(ValueError, match="unknown policies"):
+        get_sweep("fig2").expand(policies=("nope",))
+    with pytest.raises(ValueError, match="unknown sweep"):
+        get_sweep("fig9")
+    with pytest.raises(ValueError, match="trials"):
+        get_sweep("fig2").expand(trials=0)
+
+
+def test_spec_config_realises_the_spec() -> None:
+    s = next(x for x in get_sweep("fig3").expand(trials=1) if x.l_loc == 20
+             and x.policy == "orbbuf")
+    cfg = runner.spec_config(s)
+    assert cfg["selection"]["l_loc_stereo"] == 20 and cfg["selection"]["l_f_stereo"] == 9
+    assert cfg["run"]["policy"] == "orbbuf" and cfg["upload"]["policy"] == "orbslam3"
+    assert cfg["link"]["share"] == 0.01
+    bw = next(x for x in get_sweep("fig5").expand(trials=1) if x.constraint.value == 40)
+    cfg = runner.spec_config(bw)
+    from traces import load_trace
+
+    tr = load_trace(cfg["link"]["up_trace"])
+    assert tr.capacity_bps(0.5) == pytest.approx(40e6)
+
+
+def test_missing_config_field_fails_with_its_name() -> None:
+    f4 = get_sweep("fig4").expand(trials=1)[0]
+    try:
+        cfg = runner.spec_config(f4)
+    except ConfigError as e:
+        assert "kf_fraction" in str(e)
+    else:
+        assert cfg["upload"]["kf_fraction"] == 0.5
+
+
+def test_plan_skips_complete_runs_only(tmp_path: Path) -> None:
+    specs = get_sweep("table1").expand(trials=2)
+    with ResultsStore(tmp_path / "r.sqlite") as st:
+        todo, skip = runner.plan(specs, st)
+        assert (len(todo), len(skip)) == (12, 0)
+        st.add_run({**runner.store_meta(specs[0]), "status": "complete"})
+        st.add_run({**runner.store_meta(specs[1]), "status": "incomplete", "error": "x"})
+        todo, skip = runner.plan(specs, st)
+        assert [s.key for s in skip] == [specs[0].key]
+        assert specs[1] in todo and len(todo) == 11
+        todo, _ = runner.plan(specs, st, max_runs=3)
+        assert len(todo) == 3
+
+
+def test_failed_runs_are_recorded_not_dropped(tmp_path: Path) -> None:
+    """A real run of a sequence that does not exist: the subprocess fails, the store keeps the
+    run as incomplete with the error, and a rerun tries it again."""
+    spec = get_sweep("table1").expand(trials=1, sequences=("no-such-sequence",),
+                                      policies=("drop_oldest",), max_frames=2)[0]
+    db = tmp_path / "r.sqlite"
+    summ = runner.run_specs([spec], db, tmp_path / "runs", jobs=1, timeout_s=120,
+                            progress=False)
+    assert len(summ.failed) == 1 and summ.failed[0].error
+    with ResultsStore(db) as st:
+        row = st.get_run(spec.key)
+        assert row["status"] == "incomplete" and row["extra"]["error"]
+        assert row["extra"]["spec"]["sequence"] == "no-such-sequence"
+        todo, _ = runner.plan([spec], st)
+        assert todo == [spec]
+    assert (tmp_path / "runs" / spec.key / "stderr.log").is_file()
+
+
+def test_every_sweep_has_a_title_and_known_policies() -> None:
+    for s in SWEEPS.values():
+        assert s.title and set(s.policies) <= set(ALL_POLICIES)
