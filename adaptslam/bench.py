@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
     "selection": ("slam.selection.bench", "run", "selection policies: time, reuse speed-up, gap"),
     "device": ("device.bench", "run", "tracking fps and local-map latency per policy"),
     "netem": ("netem.fidelity", "bench", "trace-shaping fidelity in network namespaces"),
+    "evaluation": ("evaluation.bench", "run", "report time, .rrd size, ATE vs evo"),
 }
 
 
@@ -25,6 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         bp = bsub.add_parser(name, help=helptext, description=helptext)
         bp.add_argument("--json", action="store_true", help="print the result as JSON")
         bp.add_argument("--quick", action="store_true", help="smaller sizes (for CI)")
+        if name == "selection":
+            bp.add_argument("--graph", metavar="FILE", default=None,
+                            help="recorded pose graph (JSON, see slam/selection/graphgen.py) "
+                                 "instead of the generated run")
         bp.set_defaults(func=_run, bench_name=name)
 
 
