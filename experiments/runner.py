@@ -214,7 +214,8 @@ def record_failure(db: Path, spec: RunSpec, error: str, run_dir: Path | None,
 
 
 def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
-                 device_dir: Path | None = None) -> tuple[str, float | None, str | None]:
+                 device_dir: Path | None = None, config: dict[str, Any] | None = None
+                 ) -> tuple[str, float | None, str | None]:
     """Evaluate the device out dir into the store under spec.key. Returns (status, ATE, error):
     a run is complete only with a finite RMS ATE."""
     from evaluation.report import write_run_report
@@ -231,7 +232,7 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
         with ResultsStore(db) as st:
             row, mets = st.get_run(spec.key), st.metrics(spec.key)
             mets.update(summary_metrics(device_dir or run_dir))
-            meta = {**row["extra"], **store_meta(spec), "config": row["config"],
+            meta = {**row["extra"], **store_meta(spec), "config": row["config"] or config or {},
                     "run_dir": row["run_dir"], "scale": row["scale"], "seconds": seconds,
                     "status": "complete" if ok else "incomplete"}
             if err:
@@ -299,7 +300,7 @@ def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOu
         if err is not None:
             record_failure(db, spec, err, run_dir, secs, cfg)
             return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
-        status, ate, err = evaluate_run(db, spec, run_dir, secs, run_dir / "device")
+        status, ate, err = evaluate_run(db, spec, run_dir, secs, run_dir / "device", cfg)
         return RunOutcome(spec, status, time.monotonic() - t0, err, ate, run_dir)
     except Exception as e:  # any failure is recorded, never dropped
         secs = time.monotonic() - t0
@@ -352,6 +353,7 @@ class _Progress:
 
     def __enter__(self) -> _Progress:
         if self.enabled:
+            from rich.console import Console
             from rich.progress import (
                 BarColumn,
                 MofNCompleteColumn,
@@ -363,7 +365,8 @@ class _Progress:
 
             self._p = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
                                TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
-                               TextColumn("ETA"), TimeRemainingColumn())
+                               TextColumn("ETA"), TimeRemainingColumn(),
+                               console=Console(width=None if sys.stdout.isatty() else 200))
             self._p.start()
             self._task = self._p.add_task("sweep", total=self.total, info="")
         return self

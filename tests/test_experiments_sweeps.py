@@ -147,3 +147,26 @@ def test_failed_runs_are_recorded_not_dropped(tmp_path: Path) -> None:
 def test_every_sweep_has_a_title_and_known_policies() -> None:
     for s in SWEEPS.values():
         assert s.title and set(s.policies) <= set(ALL_POLICIES)
+
+
+@pytest.mark.integration
+def test_tiny_real_sweep_resumes(tmp_path: Path) -> None:
+    """Two real device runs (euroc-micro, 10 frames, both at once), evaluated into the store;
+    the second call runs nothing."""
+    specs = get_sweep("table1").expand(trials=1, sequences=("euroc-micro",),
+                                       policies=("drop_oldest", "adaptslam"), max_frames=10,
+                                       edge="none")
+    db = tmp_path / "r.sqlite"
+    first = runner.run_specs(specs, db, tmp_path / "runs", jobs=2, timeout_s=300,
+                             progress=False)
+    assert [o.error for o in first.failed] == [] and len(first.completed) == 2
+    with ResultsStore(db) as st:
+        for s in specs:
+            row = st.get_run(s.key)
+            assert row["status"] == "complete" and row["extra"]["cell_key"] == s.cell_key
+            mets = st.metrics(s.key)
+            assert 0 < mets["ate_rmse"][0] < 0.1
+            assert mets["local_map_latency_ms"][0] is not None
+            assert row["config"]["run"]["policy"] == s.policy
+    second = runner.run_specs(specs, db, tmp_path / "runs", jobs=2, progress=False)
+    assert second.skipped == 2 and second.outcomes == []
