@@ -123,7 +123,8 @@ class UploadStats:
     windows: list[tuple[float, float, int, int]] = field(default_factory=list)
     sent_msgs: int = 0
     sent_bytes: int = 0
-    resent: int = 0
+    resent: int = 0            # messages for keyframes that had been sent before
+    retx_timeouts: int = 0     # unacked keyframes returned to the candidates after retx_s
     queue_full: int = 0
     acks: int = 0
     maps_merged: int = 0
@@ -170,6 +171,7 @@ class Uploader:
         self._covis: dict[int, dict[int, int]] = {}
         self._sizes: dict[int, int] = {}
         self._imu: dict[int, ImuDelta] = {}
+        self._ever_sent: set[int] = set()
         self.acked: set[int] = set()                       # K_g,edge
         self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
         self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
@@ -244,7 +246,7 @@ class Uploader:
             for k, (sent_at, _) in list(self.in_flight.items()):
                 if now - sent_at > self.retx_s:
                     del self.in_flight[k]            # back to candidates
-                    self.stats.resent += 1
+                    self.stats.retx_timeouts += 1
             D, cap = self._budget()
             max_msg = max(self._sizes.values(), default=0)
             self._tokens = min(self._tokens + D, D + max_msg)
@@ -273,6 +275,9 @@ class Uploader:
                         break
                     self.in_flight[c] = (now, len(data))
                     sent_ids.add(c)
+                    if c in self._ever_sent:
+                        self.stats.resent += 1
+                    self._ever_sent.add(c)
                     sent += len(data)
                     self.stats.sent_msgs += 1
                     self.stats.sent_bytes += len(data)
@@ -331,6 +336,8 @@ class Uploader:
                 self.stats.acks += 1
                 sent = self.in_flight.pop(k, None)
                 if sent is not None:
+                    self.tel.emit("latency", self._now, {"stage": "link_transfer", "kf_id": k,
+                                                         "ms": (now - sent[0]) * 1e3})
                     start = max(sent[0], self._last_ack_t if self._last_ack_t is not None
                                 else sent[0])
                     dt = now - start
@@ -341,6 +348,7 @@ class Uploader:
             self._last_ack_t = now
 
     def _on_map(self, m: MapDownlink) -> None:
+        t0 = time.perf_counter()
         with self._lock:
             if m.version <= self.map_version and not (m.full and m.version != self.map_version):
                 self.stats.maps_rejected += 1
@@ -351,10 +359,11 @@ class Uploader:
                 return
             for k, T in zip(m.kf_ids.tolist(), m.T_w_c, strict=True):
                 self.edge_poses[k] = T
-                self._updates.append((k, T))
-                self.tel.emit("kf_event", self._now, {"kf_id": k, "event": "on_device"})
+                self._updates.append((k, T))   # the device loop emits kf_event on_device
             self.map_version = m.version
             self.stats.maps_merged += 1
+            self.tel.emit("latency", self._now, {"stage": "map_merge", "version": m.version,
+                                                 "ms": (time.perf_counter() - t0) * 1e3})
             self._heartbeat(self._now)
 
     def poll_map(self) -> list[tuple[int, np.ndarray]]:
@@ -369,7 +378,8 @@ class Uploader:
             s = self.stats
             return {"uploaded": len(self.acked), "keyframes": len(self._kfs),
                     "in_flight": len(self.in_flight), "sent_msgs": s.sent_msgs,
-                    "sent_bytes": s.sent_bytes, "resent": s.resent, "acks": s.acks,
+                    "sent_bytes": s.sent_bytes, "resent": s.resent,
+                    "retx_timeouts": s.retx_timeouts, "acks": s.acks,
                     "maps_merged": s.maps_merged, "map_version": self.map_version,
                     "link_use": s.link_use(), "budget": self.budget,
                     "rate_estimate_Bps": self._rate, "sizes": sorted(self._sizes.values())}

@@ -218,3 +218,34 @@ def test_silent_device_is_freed(edge) -> None:
           f"(timeout 2 s)")
     assert st["devices_freed"] == 1 and "gone" not in st["devices"]
     dev.session.close()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("ADAPTSLAM_SLOW_TESTS") != "1",
+                    reason="42 s real-process 30 s outage; set ADAPTSLAM_SLOW_TESTS=1 (the 30 s "
+                           "case also runs in-process in test_edge_inproc.py)")
+def test_outage_edge_frozen_30s(edge) -> None:
+    """30 s with the edge frozen: longer than Zenoh's lease, so the transport closes and the
+    device's session reconnects; unacked keyframes are resent and deduplicated."""
+    port, start = edge
+    proc = start()
+    dev = Device(port)
+    kfs = micro_keyframes()
+    dev.run(kfs[:6])
+    os.kill(proc.pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    acked_at_stop = len(dev.up.acked)
+    dev.run(kfs[6:], period_s=0.2)
+    while time.monotonic() - t_stop < 30.0:
+        dev.up.tick(dev.now())
+        time.sleep(0.1)
+    during_outage = len(dev.up.acked)
+    os.kill(proc.pid, signal.SIGCONT)
+    t_resume = time.monotonic()
+    st = _final_check(dev, len(kfs))
+    print(f"\nfault (a) 30 s outage: acked at stop {acked_at_stop}, during {during_outage}, "
+          f"all {len(kfs)} acked {time.monotonic() - t_resume:.1f} s after recovery, edge "
+          f"duplicates {st['duplicates']}, device resends {dev.up.stats.resent} "
+          f"(timeouts {dev.up.stats.retx_timeouts})")
+    assert during_outage <= acked_at_stop + 2
+    dev.close()
