@@ -159,13 +159,26 @@ def compose_available() -> str | None:
 
 
 def compose_command(spec: RunSpec, out_dir: Path) -> tuple[list[str], dict[str, str]]:
-    """scripts/run-trace.sh with the spec in its environment (TRACE SEQUENCE POLICY MODE ...)."""
+    """`scripts/run-trace.sh TRACE SEQUENCE POLICY MODE` (as `make run-trace` calls it), the spec
+    also in its environment (TRACE SEQUENCE POLICY MODE SEED RUN_ID OUT_DIR SHARE MAX_FRAMES)."""
     env = dict(os.environ, TRACE=str(spec.constraint.trace), SEQUENCE=spec.sequence,
                POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=spec.key,
                OUT_DIR=str(out_dir), SHARE=str(spec.share))
     if spec.max_frames is not None:
         env["MAX_FRAMES"] = str(spec.max_frames)
-    return ["bash", str(RUN_TRACE_SCRIPT)], env
+    return ["bash", str(RUN_TRACE_SCRIPT), str(spec.constraint.trace), spec.sequence,
+            spec.policy, spec.mode], env
+
+
+def compose_output(spec: RunSpec, run_dir: Path) -> Path | None:
+    """The device out dir a compose run left: $OUT_DIR, else <results>/<run id>[/device]."""
+    from adaptslam.paths import results_root
+
+    for d in (run_dir / "device", results_root() / spec.key / "device",
+              results_root() / spec.key):
+        if (d / "trajectory.txt").is_file() or (d / "summary.json").is_file():
+            return d
+    return None
 
 
 def run_subprocess(cmd: list[str], log_dir: Path, timeout_s: float,
@@ -300,7 +313,16 @@ def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOu
         if err is not None:
             record_failure(db, spec, err, run_dir, secs, cfg)
             return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
-        status, ate, err = evaluate_run(db, spec, run_dir, secs, run_dir / "device", cfg)
+        device_dir = run_dir / "device"
+        if spec.edge == "compose":
+            found = compose_output(spec, run_dir)
+            if found is None:
+                err = (f"{RUN_TRACE_SCRIPT.name} exited 0 but left no trajectory.txt/"
+                       f"summary.json in {device_dir} or <results>/{spec.key}")
+                record_failure(db, spec, err, run_dir, secs, cfg)
+                return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
+            device_dir = found
+        status, ate, err = evaluate_run(db, spec, run_dir, secs, device_dir, cfg)
         return RunOutcome(spec, status, time.monotonic() - t0, err, ate, run_dir)
     except Exception as e:  # any failure is recorded, never dropped
         secs = time.monotonic() - t0

@@ -170,3 +170,13 @@ def test_tiny_real_sweep_resumes(tmp_path: Path) -> None:
             assert row["config"]["run"]["policy"] == s.policy
     second = runner.run_specs(specs, db, tmp_path / "runs", jobs=2, progress=False)
     assert second.skipped == 2 and second.outcomes == []
+
+
+def test_fig6_without_the_testbed_fails_clearly(tmp_path: Path) -> None:
+    why = runner.compose_available()
+    if why is None:
+        pytest.skip("the compose testbed is present here; fig6 runs for real")
+    specs = get_sweep("fig6").expand(trials=1)
+    with pytest.raises(runner.SweepUnavailableError, match="compose testbed cannot run"):
+        runner.run_specs(specs, tmp_path / "r.sqlite", tmp_path / "runs", progress=False)
+    assert not (tmp_path / "runs").exists()
