@@ -183,6 +183,17 @@ class PoseGraph:
                     W[i, j] = w
         return W
 
+    def weight_block(self, rows: Sequence[int], cols: Sequence[int]) -> np.ndarray:
+        """Dense (len(rows), len(cols)) float64 matrix of total weights rows × cols."""
+        col = {kf: j for j, kf in enumerate(cols)}
+        out = np.zeros((len(rows), len(col)))
+        for i, kf in enumerate(rows):
+            for nb, w in self._adj[kf].items():
+                j = col.get(nb)
+                if j is not None:
+                    out[i, j] = w
+        return out
+
     def weight_to_set(self, nodes: Sequence[int], targets: Iterable[int]) -> np.ndarray:
         """(n,) total weight from each of `nodes` to the set `targets`."""
         tset = set(targets)

@@ -63,11 +63,9 @@ class Policy:
             fixed = covisible_fixed(graph, [new_kf, *k_loc], pool or None, l_f)
             return finish_local(graph, new_kf, k_loc, fixed, FIXED_RULE_ORBSLAM3, stats)
         pool_set = set(pool)
-        rel: list[int] = []
-        for kf in k_loc:
-            rel += [nb for nb in graph.neighbors(kf) if nb in pool_set and nb not in rel]
-        Wfp = np.array([[graph.weight(kf, f) for f in rel] for kf in k_loc]).reshape(
-            len(k_loc), len(rel))
+        rel_set = {nb for kf in k_loc for nb in graph.neighbors(kf) if nb in pool_set}
+        rel = sorted(rel_set, key=graph.order)
+        Wfp = graph.weight_block(k_loc, rel)
         A = reduced_from_weights(W, wa, np.asarray(res.chosen, dtype=int))
         picked, gain, st = lazy_greedy_anchors(A, Wfp, l_f)
         fixed = [rel[i] for i in picked]

@@ -68,9 +68,12 @@ def batch_logdet(W: np.ndarray, wa: np.ndarray, idx: np.ndarray,
     return out
 
 
-def _chunks(it: Iterator[tuple[int, ...]], n: int) -> Iterator[np.ndarray]:
+def _chunks(it: Iterator[tuple[int, ...]], n: int, dim: int | None = None
+            ) -> Iterator[np.ndarray]:
+    """Blocks of combinations as (b, n) arrays; b keeps b·dim² matrix entries ≤ ~2M."""
+    size = CHUNK if dim is None else max(16, min(CHUNK, 2_000_000 // max(1, dim * dim)))
     while True:
-        block = list(itertools.islice(it, CHUNK))
+        block = list(itertools.islice(it, size))
         if not block:
             return
         yield np.array(block, dtype=int).reshape(len(block), n)
@@ -110,8 +113,7 @@ class Policy:
         best_ld, best_loc, best_fix = -np.inf, (), ()
         count = 0
         if joint:
-            Wfr = np.array([[graph.weight(c, f) for f in rel] for c in comp]).reshape(
-                len(comp), len(rel))
+            Wfr = graph.weight_block(comp, rel)
         blocks = (b for r in sizes
                   for b in _chunks(itertools.combinations(range(len(comp)), r), r))
         for block in blocks:
@@ -157,7 +159,7 @@ class Policy:
         nb = len(base)
         best_ld, best = -np.inf, ()
         for r in range(len(pool) + 1):
-            for block in _chunks(itertools.combinations(range(len(pool)), r), r):
+            for block in _chunks(itertools.combinations(range(len(pool)), r), r, nb + r):
                 feas = cost[block].sum(axis=1) <= room + 1e-9 if r else np.ones(1, bool)
                 block = block[feas]
                 if not len(block):

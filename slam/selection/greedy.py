@@ -5,6 +5,10 @@ Universe: indices 0..U-1 = `n_base` always-free nodes followed by the candidates
 holds edge weights, `wa` (U,) the total weight of each node to the anchor set. A state Λ is a
 set of chosen candidates; its matrix is Ĩ(base ∪ Λ) (graph induced on base ∪ Λ ∪ anchors).
 
+Beam width: h = H while the free set (base ∪ Λ) has at most l_thr keyframes, else 1 (Alg. 2,
+line 3). In Problem 2 the existing global map is part of Λ's base (Lemma 4: a large base makes
+the objective nearly submodular), so a large K_g,edge runs the plain greedy.
+
 Budgeted form (unequal sizes): each step ranks (Λ, n) pairs by marginal gain per byte among the
 candidates that still fit; the beam keeps the top-h distinct sets; at the end the best state by
 objective is compared with the best feasible single keyframe and the better one is returned.
@@ -15,7 +19,6 @@ Alg. 2 with l_loc = D/d.
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -34,12 +37,15 @@ ReuseMode = Literal["exact", "approx", "off"]
 
 
 @dataclass
-class _State:
-    free: np.ndarray            # universe indices: base then chosen (matrix order)
-    chosen: tuple[int, ...]     # chosen candidate universe indices, in selection order
-    B: np.ndarray               # Ĩ(free)⁻¹
-    logdet: float
-    cost: float = 0.0
+class _Beam:
+    """The h states of one step, stacked (all have the same free-set size m)."""
+
+    F: np.ndarray               # (h, m) universe indices: base then chosen (matrix order)
+    Bs: np.ndarray              # (h, m, m) Ĩ(free)⁻¹
+    lds: np.ndarray             # (h,) log det Ĩ(free)
+    costs: np.ndarray           # (h,) bytes used
+    masks: np.ndarray           # (h, C) candidate not chosen and adjacent to free ∪ anchors
+    chosen: list[tuple[int, ...]]
 
 
 @dataclass
@@ -50,21 +56,19 @@ class GrowResult:
     stats: dict = field(default_factory=dict)
 
 
-def _gains(mode: ReuseMode, W: np.ndarray, wa: np.ndarray, states: list[_State],
+def _gains(mode: ReuseMode, W: np.ndarray, wa: np.ndarray, beam: _Beam,
            st: np.ndarray, cand: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
     if mode == "off":
-        return direct_gains(W, wa, [s.free for s in states], [s.logdet for s in states],
-                            st, cand)
-    Bs = np.stack([s.B for s in states])
+        return direct_gains(W, wa, list(beam.F), beam.lds.tolist(), st, cand)
     fn = exact_gains if mode == "exact" else approx_gains
-    return fn(Bs, st, a, w)
+    return fn(beam.Bs, st, a, w)
 
 
 SMALL_M = 48   # free-set size up to which child inverses are recomputed in one batched call
 
 
-def _child_inverses(W: np.ndarray, wa: np.ndarray, parents: list[_State],
-                    frees: np.ndarray, a: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
+def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
+                    frees: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Ĩ(free)⁻¹ of each child (frees (h, m+1)). Small m: one batched inverse of the freshly
     built matrices (exact, no drift); large m: Woodbury + bordering from the parent's B."""
     if frees.shape[1] <= SMALL_M:
@@ -72,148 +76,148 @@ def _child_inverses(W: np.ndarray, wa: np.ndarray, parents: list[_State],
         M = -Wb
         d = np.arange(frees.shape[1])
         M[:, d, d] = Wb.sum(axis=2) + wa[frees]
-        return list(np.linalg.inv(M))
-    return [grow_inverse(p.B, a[i], float(w[i])) for i, p in enumerate(parents)]
+        return np.linalg.inv(M)
+    return np.stack([grow_inverse(B, a[i], float(w[i])) for i, B in enumerate(parent_Bs)])
 
 
 def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = None,
          costs: np.ndarray | None = None, budget: float | None = None, H: int = 5,
-         l_thr: int = 30, mode: ReuseMode = "exact") -> GrowResult:
+         l_thr: int = 30, mode: ReuseMode = "exact", check: bool = False) -> GrowResult:
     """Top-h greedy growth (Alg. 2) from the base set, adding up to `max_add` candidates
     and/or keeping Σ costs ≤ budget. `costs` is indexed by universe index (only candidate
-    entries are used). Returns the best state found."""
+    entries are used). Returns the best state found. `check` (benchmarks/tests) evaluates every
+    step with all three forms and records the largest |exact − direct| and |approx − direct|
+    in stats."""
     U = W.shape[0]
-    base = np.arange(n_base)
-    cand_all = np.arange(n_base, U)
-    C = cand_all.size
+    C = U - n_base
     budgeted = costs is not None
     if budgeted and budget is None:
         raise ValueError("grow: costs given without a budget")
+    base = np.arange(n_base)
     A0 = reduced_from_weights(W, wa, base)
     ld0 = logdet_or_ninf(A0)
     if not np.isfinite(ld0):
         raise ValueError("grow: base set is not connected to the anchors")
-    B0 = np.linalg.inv(A0) if n_base else np.zeros((0, 0))
-    active = [_State(base, (), B0, ld0)]
-    finished: list[_State] = []
+    Wc = W[:, n_base:] > 0                                   # (U, C) adjacency to candidates
+    mask0 = (wa[n_base:] > 0) | Wc[:n_base].any(axis=0)
+    beam = _Beam(F=base[None, :], Bs=np.linalg.inv(A0)[None] if n_base else np.zeros((1, 0, 0)),
+                 lds=np.array([ld0]), costs=np.zeros(1), masks=mask0[None, :], chosen=[()])
+    finished: list[tuple[float, tuple[int, ...]]] = []
     best_single: tuple[float, int] | None = None
     n_evals = 0
-    has_edge = (W[:, n_base:] > 0).any(axis=0) | (wa[n_base:] > 0)   # per candidate
-    while active:
-        n_chosen = len(active[0].chosen)
+    err_exact = err_approx = 0.0
+    cost_c = costs[n_base:] if budgeted else None
+    while True:
+        n_chosen = len(beam.chosen[0])
         if (max_add is not None and n_chosen >= max_add) or C == 0:
-            finished += active
             break
-        h = H if n_chosen <= l_thr else 1
-        nA = len(active)
-        F = np.stack([s.free for s in active])                       # (A, m)
-        st = np.repeat(np.arange(nA), C)
-        cand = np.tile(cand_all, nA)
-        in_state = np.zeros((nA, U), dtype=bool)
-        in_state[np.arange(nA)[:, None], F] = True
-        ok = ~in_state[st, cand] & has_edge[cand - n_base]
+        h = H if n_base + n_chosen <= l_thr else 1   # |Λ| counts the base (Problem 2)
+        ok = beam.masks
         if budgeted:
-            room = budget - np.array([s.cost for s in active])
-            ok &= costs[cand] <= room[st] + 1e-9
-        st, cand = st[ok], cand[ok]
-        a = W[cand[:, None], F[st]]
-        w = wa[cand]
-        ok = (w > 0) | (a > 0).any(axis=1)
-        if not ok.all():
-            st, cand, a, w = st[ok], cand[ok], a[ok], w[ok]
+            ok = ok & (cost_c[None, :] <= (budget - beam.costs)[:, None] + 1e-9)
+        st, cc = np.nonzero(ok)
         if st.size == 0:
-            finished += active
             break
-        gains = _gains(mode, W, wa, active, st, cand, a, w)
+        cand = cc + n_base
+        a = W[cand[:, None], beam.F[st]]
+        w = wa[cand]
+        gains = _gains(mode, W, wa, beam, st, cand, a, w)
         n_evals += gains.size
-        key = gains / costs[cand] if budgeted else gains
+        if check:
+            di = _gains("off", W, wa, beam, st, cand, a, w)
+            fin_d = np.isfinite(di)
+            for m_ in ("exact", "approx"):
+                got = _gains(m_, W, wa, beam, st, cand, a, w)
+                fin = fin_d & np.isfinite(got)
+                e = float(np.abs(got[fin] - di[fin]).max()) if fin.any() else 0.0
+                if m_ == "exact":
+                    err_exact = max(err_exact, e if (fin == fin_d).all() else np.inf)
+                else:
+                    err_approx = max(err_approx, e)
+        key = gains / cost_c[cc] if budgeted else gains
         if budgeted and n_chosen == 0:
-            g_ex = gains if mode != "approx" else _gains("exact", W, wa, active, st, cand,
-                                                         a, w)
+            g_ex = gains if mode != "approx" else _gains("exact", W, wa, beam, st, cand, a, w)
             i = int(np.argmax(g_ex))
-            best_single = (active[0].logdet + float(g_ex[i]), int(cand[i]))
+            best_single = (float(beam.lds[0] + g_ex[i]), int(cand[i]))
         order = np.argsort(-key, kind="stable")
         picked: list[int] = []
         seen: set[frozenset[int]] = set()
-        for i in order.tolist():
+        for i in order[: h * 8].tolist() if h == 1 else order.tolist():
             if len(picked) >= h or not np.isfinite(key[i]):
                 break
-            members = frozenset((*active[st[i]].chosen, int(cand[i])))
+            members = frozenset((*beam.chosen[st[i]], int(cand[i])))
             if members not in seen:
                 seen.add(members)
                 picked.append(i)
         if not picked:
-            finished += active
             break
         pk = np.array(picked)
+        par = st[pk]
         g = gains[pk]
         if mode == "approx":   # the approximation only ranks; states keep exact values
-            g = exact_gains(np.stack([active[j].B for j in st[pk]]), np.arange(pk.size),
-                            a[pk], w[pk])
-        parents = [active[j] for j in st[pk].tolist()]
-        frees = np.column_stack([F[st[pk]], cand[pk]])
-        invs = _child_inverses(W, wa, parents, frees, a[pk], w[pk])
-        extended = set(st[pk].tolist())
-        if budgeted:   # every reached feasible set is a valid answer
-            finished += [s for j, s in enumerate(active) if j not in extended]
-        active = [
-            _State(free=frees[c], chosen=(*p.chosen, int(cand[i])), B=invs[c],
-                   logdet=p.logdet + float(g[c]),
-                   cost=p.cost + (float(costs[cand[i]]) if budgeted else 0.0))
-            for c, (i, p) in enumerate(zip(picked, parents, strict=True))]
-    pool = finished or active
-    best = max(pool, key=lambda s: s.logdet)
-    chosen, ld = list(best.chosen), best.logdet
+            g = exact_gains(beam.Bs[par], np.arange(pk.size), a[pk], w[pk])
+        if budgeted:           # every reached feasible set is a valid answer
+            done = np.setdiff1d(np.arange(len(beam.chosen)), par)
+            finished += [(float(beam.lds[j]), beam.chosen[j]) for j in done.tolist()]
+        frees = np.column_stack([beam.F[par], cand[pk]])
+        masks = beam.masks[par] | Wc[cand[pk]]
+        masks[np.arange(pk.size), cc[pk]] = False
+        masks[np.arange(pk.size)[:, None], frees[:, n_base:] - n_base] = False
+        beam = _Beam(F=frees, Bs=_child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk]),
+                     lds=beam.lds[par] + g,
+                     costs=beam.costs[par] + (cost_c[cc[pk]] if budgeted else 0.0),
+                     masks=masks,
+                     chosen=[(*beam.chosen[j], int(cand[i]))
+                             for j, i in zip(par.tolist(), picked, strict=True)])
+    finished += [(float(ld), ch) for ld, ch in zip(beam.lds, beam.chosen, strict=True)]
+    ld, ch = max(finished, key=lambda t: t[0])
+    chosen = list(ch)
     if best_single is not None and best_single[0] > ld:
         chosen, ld = [best_single[1]], best_single[0]
-    return GrowResult(chosen=chosen, logdet=ld, logdet_base=ld0,
-                      stats={"n_evals": n_evals, "reuse": mode})
+    stats: dict = {"n_evals": n_evals, "reuse": mode}
+    if check:
+        stats.update(max_abs_err_exact=err_exact, max_abs_err_approx=err_approx)
+    return GrowResult(chosen=chosen, logdet=ld, logdet_base=ld0, stats=stats)
 
 
-def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int
+def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 8
                         ) -> tuple[list[int], float, dict]:
     """Problem 4: choose ≤ l_f pool anchors maximising log det(A + Σ_f diag(Wfp[:, f])).
 
     A: (m, m) Ĩ(K_loc ∪ {k}) with k anchored; Wfp: (m, P) weights from the free nodes to each
-    pool anchor. The objective is monotone submodular (Lemma 5), so lazy evaluation is exact
-    w.r.t. plain greedy. Anchors with no positive gain are never chosen.
-    Returns (pool indices in order chosen, total gain, stats)."""
+    pool anchor. The objective is monotone submodular (Lemma 5), so lazy evaluation (stale
+    gains are upper bounds; the top is accepted once it is fresh) returns exactly the plain
+    greedy's choice. Stale entries are re-evaluated `batch` at a time in one vectorised call.
+    Anchors with no positive gain are never chosen. Returns (pool indices in the order chosen,
+    total gain, stats)."""
     m, P = Wfp.shape
     if l_f <= 0 or P == 0 or m == 0:
         return [], 0.0, {"n_evals": 0}
-    B = np.linalg.inv(A)
-    # initial gains log det(I + D^½ B D^½), batched over the pool
-    a = Wfp.T                                              # (P, m)
-    g0 = _logdet_M(B, a)
-    n_evals = P
-    heap = [(-g, f) for f, g in enumerate(g0.tolist()) if g > 1e-12]
-    heapq.heapify(heap)
+    a = np.ascontiguousarray(Wfp.T)                        # (P, m)
     A_cur = A.copy()
-    ld_cur = logdet_or_ninf(A_cur)
+    B = np.linalg.inv(A_cur)
+    ub = _logdet_M(B, a)                                   # gains w.r.t. the empty set
+    n_evals = P
+    fresh = np.ones(P, dtype=bool)
+    alive = ub > 1e-12
     chosen: list[int] = []
     total = 0.0
-    stale: dict[int, bool] = {}
-    while heap and len(chosen) < l_f:
-        neg, f = heapq.heappop(heap)
-        if stale.get(f, False):
-            cand = A_cur.copy()
-            cand[np.diag_indices(m)] += Wfp[:, f]
-            g = logdet_or_ninf(cand) - ld_cur
-            n_evals += 1
-            stale[f] = False
-            if g <= 1e-12:
-                continue
-            if heap and g < -heap[0][0]:
-                heapq.heappush(heap, (-g, f))
-                continue
-            neg = -g
-        gain = -neg
-        chosen.append(f)
-        total += gain
-        A_cur[np.diag_indices(m)] += Wfp[:, f]
-        ld_cur = logdet_or_ninf(A_cur)
-        for _, other in heap:
-            stale[other] = True
+    while len(chosen) < l_f and alive.any():
+        order = np.flatnonzero(alive)[np.argsort(-ub[alive], kind="stable")]
+        top = int(order[0])
+        if fresh[top]:
+            chosen.append(top)
+            total += float(ub[top])
+            alive[top] = False
+            A_cur[np.diag_indices(m)] += Wfp[:, top]
+            B = np.linalg.inv(A_cur)
+            fresh[:] = False
+            continue
+        stale = order[~fresh[order]][:batch]
+        ub[stale] = _logdet_M(B, a[stale])
+        fresh[stale] = True
+        n_evals += stale.size
+        alive &= ub > 1e-12
     return chosen, total, {"n_evals": n_evals}
 
 

@@ -43,9 +43,11 @@ def _gather(Bs: np.ndarray, st: np.ndarray, a: np.ndarray
         return np.zeros((a.shape[0], 0)), np.zeros((a.shape[0], 0, 0)), 0
     if smax * 4 >= a.shape[1] * 3:     # dense supports: gathering would not pay off
         return a, Bs[st], a.shape[1]
+    m = a.shape[1]
     order = np.argsort(~nz, axis=1, kind="stable")[:, :smax]
     aS = np.take_along_axis(a, order, axis=1)
-    BSS = Bs[st[:, None, None], order[:, :, None], order[:, None, :]]
+    lin = (st * (m * m))[:, None, None] + (order * m)[:, :, None] + order[:, None, :]
+    BSS = Bs.ravel().take(lin)
     return aS, BSS, smax
 
 
@@ -62,17 +64,24 @@ def exact_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) ->
         r = np.sqrt(aS)
         P = np.empty((a.shape[0], s + 1, s + 1))
         M = P[:, :s, :s]
-        np.multiply(r[:, :, None] * BSS, r[:, None, :], out=M)
-        idx = np.arange(s)
+        np.multiply(BSS, r[:, :, None], out=M)
+        M *= r[:, None, :]
+        d1 = _DIAG.get(s + 1)
+        if d1 is None:
+            d1 = _DIAG.setdefault(s + 1, np.arange(s + 1))
+        idx = d1[:s]
         M[:, idx, idx] += 1.0
         P[:, :s, s] = r
         P[:, s, :s] = r
         P[:, s, s] = aS.sum(axis=1) + 1.0
         L = np.linalg.cholesky(P)
-        diag = L[:, idx, idx]
-        logdet_M = 2.0 * np.log(diag).sum(axis=1)
-        rMr = np.square(L[:, s, :s]).sum(axis=1)
+        logdet_M = 2.0 * np.log(L[:, idx, idx]).sum(axis=1)
+        last = L[:, s, :s]
+        rMr = np.einsum("ij,ij->i", last, last)
         return logdet_M + np.log(w + rMr)
+
+
+_DIAG: dict[int, np.ndarray] = {}
 
 
 def approx_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
