@@ -57,6 +57,9 @@ def register(subparsers: Any) -> None:
     pr.add_argument("--out", type=Path, default=None, help="folder (default <results>/paper)")
     pr.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
                     help="only these sweeps")
+    pr.add_argument("--name", default="REPORT.md", help="file name (default REPORT.md)")
+    pr.add_argument("--preamble", type=Path, default=None,
+                    help="Markdown file inserted after the title (e.g. timings, caveats)")
     pr.set_defaults(func=_paper_report)
 
 
@@ -125,7 +128,8 @@ def _paper_report(args: argparse.Namespace) -> int:
     for n in args.sweeps or []:
         get_sweep(n)
     out = args.out if args.out is not None else results_root() / "paper"
-    res = write_paper_report(db, out, args.sweeps)
+    pre = args.preamble.read_text(encoding="utf-8") if args.preamble else ""
+    res = write_paper_report(db, out, args.sweeps, filename=args.name, preamble=pre)
     print(f"{res['runs']} sweep runs; report {res['report']}")
     for c in res["claims"]:
         print(f"  [{c['verdict']}] {c['claim']}")

@@ -142,6 +142,13 @@ def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
     return out
 
 
+def _lm_errors(rows: list[dict[str, Any]]) -> str:
+    """Local-mapping failures (e.g. BruteForce above its combination cap) summed over runs."""
+    v = [r["metrics"].get("summary.local_mapping.errors") for r in rows]
+    v = [x for x in v if x is not None]
+    return str(int(sum(v))) if v else "–"
+
+
 def _panel(sweep: Sweep, spec: dict[str, Any]) -> str:
     c = spec.get("constraint") or {}
     if sweep.name == "fig3":
@@ -167,8 +174,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
     head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean [{unit}] " \
-           f"| std | 95% CI |"
-    L += [head, "|" + "---|" * 10]
+           f"| std | 95% CI | LM errors |"
+    L += [head, "|" + "---|" * 11]
     defined = [s.policy for s in sweep.expand(trials=1)]
     order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
@@ -185,7 +192,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
         d = 1 if unit == "ms" else 4
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
                  f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
-                 f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] |")
+                 f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | {_lm_errors(rs)} |")
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok
     if sweep.name == "table1":
@@ -246,9 +253,11 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
 
 def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None = None,
                        img_rel: str = "img", title: str = "Paper reproduction: AdaptSLAM "
-                       "(INFOCOM 2023) on this testbed") -> dict[str, Any]:
-    """Write out_dir/REPORT.md (+ out_dir/img_rel/*.png). `store` is an
-    evaluation.store.ResultsStore or a path to one. Returns {report, claims, runs}."""
+                       "(INFOCOM 2023) on this testbed", filename: str = "REPORT.md",
+                       preamble: str = "") -> dict[str, Any]:
+    """Write out_dir/filename (+ out_dir/img_rel/*.png). `store` is an
+    evaluation.store.ResultsStore or a path to one; `preamble` (Markdown) goes after the
+    title. Returns {report, claims, runs}."""
     from evaluation.store import ResultsStore
 
     own = not hasattr(store, "runs")
@@ -264,6 +273,8 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
          "number below is a measured run (N = trials that completed). Relative reductions are "
          "1 − mean(ATE AdaptSLAM)/mean(ATE baseline) per cell, averaged over cells as the paper "
          "does. Verdict rule: " + cl.VERDICT_RULE, ""]
+    if preamble:
+        L[2:2] = [preamble.strip(), ""]
     all_claims: list[dict[str, Any]] = []
     body: list[str] = []
     used_seqs: set[str] = set()
@@ -295,6 +306,6 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
     L += ["", "## Sequences used", ""]
     L += [f"- {n}: {k}" for n, k in sequence_kinds(used_seqs).items()] or ["- none yet"]
     L += ["", *body]
-    path = out_dir / "REPORT.md"
+    path = out_dir / filename
     atomic_write_text(path, "\n".join(L) + "\n")
     return {"report": str(path), "claims": all_claims, "runs": len(rows)}
