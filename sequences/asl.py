@@ -86,7 +86,9 @@ class Sequence:
         if self.groundtruth is not None:
             out["frames_with_groundtruth"] = int(self.groundtruth.covers(self.cam_t_ns).sum())
         if self.meta:
-            out["render"] = {k: v for k, v in self.meta.items() if k != "inputs"}
+            keep = ("sequence", "seed", "start", "frames", "renderer_version", "inputs_hash",
+                    "room", "room_lo_m", "room_hi_m")
+            out["render"] = {k: self.meta[k] for k in keep if k in self.meta}
         return out
 
 

@@ -1,0 +1,102 @@
+"""`Renderer`: the scene, both cameras' rays and the camera poses of one catalogue sequence.
+
+Camera poses: T_W_C(t) = T_W_B(t) · T_B_C, with T_W_B interpolated from the real ground truth
+(linear position, slerp rotation) at the real camera timestamps, and T_B_C from the real
+Kalibr calibration. Only timestamps covered by the ground truth are rendered.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sequences.calibration import StereoCalibration, read_kalibr_calibration
+from sequences.catalogue import CATALOGUE, ROOM_SEQUENCES, CatalogueEntry, get_entry
+from sequences.csvio import read_timestamps
+from sequences.render.camera import CameraRays, camera_rays
+from sequences.render.raycast import ViewGeometry, render_view
+from sequences.render.scene import Scene, build_scene, load_patch_images
+from sequences.trajectory import Trajectory, read_groundtruth_csv
+
+RENDERER_VERSION = "1"
+NOISE_SIGMA = 1.0        # grey levels of Gaussian sensor noise
+PATCH_SOURCE = "datasets/euroc-micro"
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class Renderer:
+    """Everything needed to render frame i of a sequence (picklable-free; shared via fork)."""
+
+    entry: CatalogueEntry
+    seed: int
+    calib: StereoCalibration
+    scene: Scene
+    cam0: CameraRays
+    cam1: CameraRays
+    t_ns: np.ndarray            # (N,) rendered camera timestamps
+    T_W_C0: np.ndarray          # (N, 4, 4)
+    T_W_C1: np.ndarray
+    groundtruth: Trajectory
+    inputs: dict[str, str]      # shared-relative path -> sha256
+
+    @classmethod
+    def for_sequence(cls, name: str, seed: int, shared: Path, start: int = 0,
+                     frames: int | None = None) -> Renderer:
+        """Build the renderer for catalogue sequence `name` (frames [start, start+frames))."""
+        entry = get_entry(name)
+        if entry.url is None:
+            raise ValueError(f"{name}: only the paper sequences can be rendered "
+                             f"({', '.join(k for k, e in CATALOGUE.items() if e.url)})")
+        gt = read_groundtruth_csv(shared / entry.groundtruth)
+        ts = read_timestamps(shared / entry.cam_timestamps)
+        covered = ts[gt.covers(ts)]
+        if start < 0 or start >= len(covered):
+            raise ValueError(f"--start {start}: {name} has {len(covered)} frames with ground truth")
+        if frames is not None and frames < 1:
+            raise ValueError(f"--frames must be >= 1, got {frames}")
+        sel = covered[start : None if frames is None else start + frames]
+        room_seqs = [CATALOGUE[s] for s in ROOM_SEQUENCES[entry.room]]
+        trajs = [read_groundtruth_csv(shared / e.groundtruth).p for e in room_seqs]
+        calib = read_kalibr_calibration(shared, entry.family)
+        inputs = {}
+        for rel in sorted({entry.groundtruth, entry.imu, entry.cam_timestamps,
+                           *(e.groundtruth for e in room_seqs),
+                           f"datasets/calibration/{entry.family}/kalibr_imucam_chain.yaml",
+                           f"datasets/calibration/{entry.family}/kalibr_imu_chain.yaml",
+                           f"datasets/calibration/{entry.family}/orbslam3_stereo.yaml"}):
+            inputs[rel] = sha256_file(shared / rel)
+        patches = load_patch_images(shared / PATCH_SOURCE)
+        inputs[PATCH_SOURCE + "/mav0/cam0 (patch images)"] = hashlib.sha256(
+            b"".join(p.tobytes() for p in patches)).hexdigest()
+        scene = build_scene(entry.room, trajs, seed, patches)
+        c = calib
+        cam0 = camera_rays(c.K0, c.D0, c.distortion_model, c.width, c.height)
+        cam1 = camera_rays(c.K1, c.D1, c.distortion_model, c.width, c.height)
+        T_W_B = gt.poses(sel)
+        return cls(entry, seed, calib, scene, cam0, cam1, sel, T_W_B @ c.T_B_C0,
+                   T_W_B @ c.T_B_C1, gt, inputs)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def render(self, i: int, with_geometry: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, ViewGeometry | None, ViewGeometry | None]:
+        """Raw (distorted) left and right uint8 images of frame i (+ per-pixel geometry)."""
+        noise = 2 * i + self.seed
+        left, g0 = render_view(self.scene, self.cam0, self.T_W_C0[i], noise, NOISE_SIGMA,
+                               with_geometry)
+        right, g1 = render_view(self.scene, self.cam1, self.T_W_C1[i], noise + 1, NOISE_SIGMA,
+                                with_geometry)
+        return left, right, g0, g1
