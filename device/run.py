@@ -98,9 +98,10 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                                   "fixed_rule": st.fixed_rule})
         tel.emit("latency", t_s, {"stage": "local_ba", "ms": st.ba_ms, "kf_id": st.kf_id})
 
-    mapper = LocalMapper(mp, cam, T_B_C, policy, graph, l_loc, l_f, inertial,
+    mapper = LocalMapper(mp, cam, T_B_C, policy, graph, l_loc, l_f, False,
                          orb.scale_factor, run.ba_iterations,
-                         anchor_pool=lambda: sorted(anchors), on_done=on_lm)
+                         anchor_pool=lambda: sorted(anchors), on_done=on_lm,
+                         imu_edges=inertial)
     if run.local_mapping_thread:
         mapper.start()
     imu: ImuFrontend | None = None
@@ -123,6 +124,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": []}
     kf_log: list[dict[str, Any]] = []
     last_t_ns: int | None = None
+    vi_init_t: float | None = None
     prev_kf = None
     processed = tracked = 0
     t_start = time.perf_counter()
@@ -160,6 +162,15 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                 else:
                     imu.attach_keyframe(kf, prev_kf)
             prev_kf = kf
+            if (imu is not None and not mapper.inertial and len(mp.keyframes) >= 3
+                    and (kf.t_ns - min(k.t_ns for k in mp.keyframes.values())) * 1e-9
+                    >= run.vi_init_s):
+                with mp.lock:
+                    T_corr = imu.initialise_velocities(list(mp.keyframes.values()))
+                    mp.transform_world(T_corr)
+                    tracker.transform_world(T_corr)
+                mapper.inertial = True      # IMU factors from now on
+                vi_init_t = seq_t
             covis = mp.covisibility(kf.id)
             kf.extra["covis"] = covis
             kf_log.append({"id": kf.id, "t_s": kf.t_ns * 1e-9, "event": res.event,
@@ -209,7 +220,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     }
     if imu is not None:
         summary["imu"] = {"gaps": imu.gaps, "prior_gaps": imu.prior_gaps,
-                          "gap_messages": imu.gap_messages[:10],
+                          "gap_messages": imu.gap_messages[:10], "vi_init_s": vi_init_t,
                           "stationary_init": bool(imu.init.stationary) if imu.init else None}
     gt = seq.groundtruth
     if gt is not None and len(t_arr) >= 3:

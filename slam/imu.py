@@ -166,6 +166,7 @@ class ImuFrontend:
         self.bias = np.zeros(6)
         self.init: ImuInit | None = None
         self.gaps = 0
+        self.gravity_estimate: np.ndarray | None = None
         self.prior_gaps = 0
         self.gap_messages: list[str] = []
 
@@ -184,6 +185,47 @@ class ImuFrontend:
             self.prior_gaps += 1
             return None
         return self.R_B_C.T @ R_b0_b1.T @ self.R_B_C
+
+    def initialise_velocities(self, kfs: list) -> np.ndarray:
+        """Visual-inertial initialisation on the keyframes so far (time order, with
+        preintegrations): gravity direction in the visual world by linear least squares on
+        consecutive keyframe triples (velocities eliminated: p_k − p_j − R_j·Δp_jk −
+        dt2·[(p_j − p_i − R_i·Δp_ij)/dt1 + R_i·Δv_ij] = g·(dt2² + dt1·dt2)/2), then
+        velocities by finite differences and biases from the IMU init.
+        Returns T_corr (4x4, rotation about the origin) that re-aligns the world with gravity;
+        the caller applies it to the map (poses, points) and the tracker. Keyframes' velocity
+        and bias are set (in the corrected world)."""
+        T_C_B = np.linalg.inv(self.T_B_C)
+        T_corr = np.eye(4)
+        if len(kfs) < 2:
+            return T_corr
+        Tb = [k.T_w_c @ T_C_B for k in kfs]
+        A, y = [], []
+        for a in range(len(kfs) - 2):
+            i, j, k = kfs[a], kfs[a + 1], kfs[a + 2]
+            if j.preint is None or k.preint is None or j.prev_kf_id != i.id \
+                    or k.prev_kf_id != j.id:
+                continue
+            dt1, dt2 = j.preint.deltaTij(), k.preint.deltaTij()
+            Ri, Rj = Tb[a][:3, :3], Tb[a + 1][:3, :3]
+            pi, pj, pk = Tb[a][:3, 3], Tb[a + 1][:3, 3], Tb[a + 2][:3, 3]
+            lhs = (pk - pj - Rj @ np.asarray(k.preint.deltaPij())
+                   - dt2 * ((pj - pi - Ri @ np.asarray(j.preint.deltaPij())) / dt1
+                            + Ri @ np.asarray(j.preint.deltaVij())))
+            A.append(np.eye(3) * 0.5 * (dt2**2 + dt1 * dt2))
+            y.append(lhs)
+        if len(A) >= 2:
+            g_hat, *_ = np.linalg.lstsq(np.vstack(A), np.concatenate(y), rcond=None)
+            if np.linalg.norm(g_hat) > 1e-3:
+                T_corr[:3, :3] = rotation_aligning(g_hat, np.array([0.0, 0.0, -1.0]))
+                self.gravity_estimate = g_hat
+        t = np.array([k.t_ns for k in kfs], np.float64) * 1e-9
+        p = np.array([(T_corr @ T)[:3, 3] for T in Tb])
+        v = np.gradient(p, t, axis=0)
+        for kf, vk in zip(kfs, v, strict=True):
+            kf.velocity_w = vk
+            kf.bias = self.bias.copy()
+        return T_corr
 
     def attach_keyframe(self, kf, prev) -> None:
         """Set kf.preint/prev_kf_id/bias/velocity_w from the previous keyframe `prev`."""

@@ -3,7 +3,7 @@
 Variables: body poses X(k) = T_w_b of the local keyframes K_loc and the map points L(p) they
 observe; the fixed keyframes K_fixed enter as X(k) constrained by `NonlinearEqualityPose3`
 (exactly constant: their values are bit-identical after optimisation; in VI, their
-velocities get a tight prior as the Python wrapper has no vector equality). Observations are
+velocities get a firm prior (σ 0.05 m/s), their biases an equality). Observations are
 `GenericStereoFactor3D` (u_l, u_r, v; Cal3_S2Stereo, body_P_sensor = T_B_C) where a right
 column exists, else `GenericProjectionFactorCal3_S2`; σ = scale_factor**level pixels, Huber
 kernel at √7.815 / √5.991. Visual-inertial: velocity V(k) and bias B(k) per keyframe and a
@@ -182,9 +182,9 @@ def _add_inertial(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, local
         values.insert(B(k), gtsam.imuBias.ConstantBias(bias[:3], bias[3:]))
     vel_prior = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
     bias_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.1), np.full(3, 0.01)])
-    tight_v = gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)   # no Vector equality in the wrapper
+    fixed_v = gtsam.noiseModel.Isotropic.Sigma(3, 0.05)   # estimated before: a firm prior
     for k in fixed_ids:
-        graph.add(gtsam.PriorFactorVector(V(k), values.atVector(V(k)), tight_v))
+        graph.add(gtsam.PriorFactorVector(V(k), values.atVector(V(k)), fixed_v))
         graph.add(gtsam.NonlinearEqualityConstantBias(B(k), values.atConstantBias(B(k))))
     for k in local_ids:
         graph.add(gtsam.PriorFactorVector(V(k), values.atVector(V(k)), vel_prior))

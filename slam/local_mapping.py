@@ -51,11 +51,13 @@ class LocalMapper:
                  graph: Any, l_loc: int, l_f: int, inertial: bool = False,
                  scale_factor: float = 1.2, ba_iterations: int = 10,
                  anchor_pool: Callable[[], Sequence[int]] | None = None,
-                 on_done: Callable[[LocalMapStats], None] | None = None) -> None:
+                 on_done: Callable[[LocalMapStats], None] | None = None,
+                 imu_edges: bool | None = None) -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
-        self.inertial = inertial
+        self.inertial = inertial          # IMU factors in the local BA (switchable)
+        self.imu_edges = inertial if imu_edges is None else imu_edges   # IMU pose-graph edges
         self.scale_factor = scale_factor
         self.ba_iterations = ba_iterations
         self.anchor_pool = anchor_pool or (lambda: [])
@@ -138,7 +140,7 @@ class LocalMapper:
         kf.extra["covis"] = covis
         with self.graph_lock:
             ids = self.graph.ids()
-            imu_prev = (self.inertial and kf.preint is not None and len(ids) > 0
+            imu_prev = (self.imu_edges and kf.preint is not None and len(ids) > 0
                         and kf.prev_kf_id == ids[-1])
             self.graph.add_keyframe(kf_id, imu_to_previous=imu_prev)
             for other, w in covis.items():

@@ -194,6 +194,17 @@ class Map:
             self.keyframes[kf_id].T_w_c = np.array(T_w_c, dtype=np.float64)
             self.version += 1
 
+    def transform_world(self, T_new_old: np.ndarray) -> None:
+        """Re-express the whole map in a new world frame (poses and points)."""
+        with self.lock:
+            for kf in self.keyframes.values():
+                kf.T_w_c = T_new_old @ kf.T_w_c
+                if kf.velocity_w is not None:
+                    kf.velocity_w = T_new_old[:3, :3] @ kf.velocity_w
+            n = self._n
+            self._pos[:n] = self._pos[:n] @ T_new_old[:3, :3].T + T_new_old[:3, 3]
+            self.version += 1
+
     def covisibility(self, kf_id: int) -> dict[int, int]:
         """Other keyframe id → number of map points shared with kf_id."""
         with self.lock:

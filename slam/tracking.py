@@ -136,6 +136,11 @@ class Tracker:
         res.state = self.state
         return res
 
+    def transform_world(self, T_new_old: np.ndarray) -> None:
+        """The map moved to a new world frame: move the last frame's pose with it."""
+        if self.last is not None and self.last.T_c_w is not None:
+            self.last.T_c_w = self.last.T_c_w @ se3_inv(T_new_old)
+
     # ------------------------------------------------------------ internals
     def _initialise(self, frame: Frame, T_w_c: np.ndarray | None, res: TrackResult,
                     event: str) -> None:
@@ -373,7 +378,8 @@ class Tracker:
         n_ref = 0
         if ref is not None:
             rp = ref.point_ids[ref.point_ids >= 0]
-            min_obs = 2 if n_kfs <= 2 else 3
+            # ORB-SLAM counts a stereo observation twice (nMinObs 2 or 3 → 1 or 2 keyframes)
+            min_obs = 1 if n_kfs <= 2 else 2
             n_ref = int((self.map.n_observations(rp) >= min_obs).sum())
         close = np.isfinite(frame.depth) & (frame.depth < self.th_depth)
         tracked = frame.point_ids >= 0
