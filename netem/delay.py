@@ -9,6 +9,9 @@ until the FIFOs are empty, then exits 0. The kernel queue holds up to `--max-len
 (default 20000, ≫ the bandwidth-delay product at 100 Mbit/s × 20 ms ≈ 170 packets); without
 `--queue-bypass` the kernel drops what it cannot queue, so a dead stage never passes
 undelayed traffic (it stalls the link, and the router, which watches the stage, fails).
+Outages: the router writes `hold QUEUE LIMIT` / `release QUEUE` lines to the stage's stdin;
+while held, the queue keeps (in order) up to LIMIT packets and drops later arrivals (droptail),
+and releases them when capacity returns. stdin EOF (router gone) stops the stage.
 
 Rules (mangle table, own chain): `-o IF -m statistic --mode random --probability P -j DROP`
 (loss), then `-o IF -j NFQUEUE --queue-num N` (delay; `-o` so only that direction).
@@ -87,8 +90,14 @@ class DelayQueue:
         self.fd = self.nfq.get_fd()
         self.released = 0
         self.max_held = 0
+        self.dropped = 0
+        self.hold_limit: int | None = None   # outage: hold everything, up to this many packets
 
     def _on_packet(self, pkt: Any) -> None:
+        if self.hold_limit is not None and len(self.held) >= self.hold_limit:
+            pkt.drop()   # droptail while the link is out
+            self.dropped += 1
+            return
         self.held.append((time.monotonic() + self.delay_s, pkt))
 
     def pump(self) -> None:
@@ -97,8 +106,13 @@ class DelayQueue:
         self.max_held = max(self.max_held, len(self.held))
 
     def release_due(self, now: float) -> float | None:
-        """Accept every packet whose time has come; release time of the next one (or None)."""
+        """Accept every packet whose time has come; release time of the next one (or None).
+
+        While holding (outage) nothing is released and no wake-up is needed.
+        """
         held = self.held
+        if self.hold_limit is not None:
+            return None
         while held and held[0][0] <= now:
             held.popleft()[1].accept()
             self.released += 1
@@ -119,24 +133,58 @@ def run_stage(queues: list[tuple[int, float]], max_len: int = 20000) -> int:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
     dqs = [DelayQueue(n, d, max_len) for n, d in queues]
     by_fd = {q.fd: q for q in dqs}
+    by_num = {q.queue_num: q for q in dqs}
+    ctl = sys.stdin.fileno()
+    pending = b""
     print("ready", flush=True)
     while True:
         now = time.monotonic()
         nxt = [t for q in dqs if (t := q.release_due(now)) is not None]
         if stopping and not nxt:
+            if any(q.held for q in dqs):   # stopping during an outage: let them go
+                for q in dqs:
+                    q.hold_limit = None
+                continue
             break
         timeout = max(0.0, min(nxt) - time.monotonic()) if nxt else 0.2
         try:
-            readable, _, _ = select.select(list(by_fd), [], [], timeout)
+            readable, _, _ = select.select([*by_fd, ctl] if ctl >= 0 else list(by_fd), [], [],
+                                           timeout)
         except InterruptedError:
             continue
         for fd in readable:
-            by_fd[fd].pump()
-    stats = " ".join(f"q{q.queue_num}:released={q.released},max_held={q.max_held}" for q in dqs)
+            if fd == ctl:
+                data = os.read(ctl, 65536)   # raw read: no hidden buffered lines
+                if not data:          # the router is gone: stop (rules without us drop)
+                    stopping, ctl = True, -1
+                    continue
+                pending += data
+                *lines, pending = pending.split(b"\n")
+                for line in lines:
+                    _control(line.decode(errors="replace"), by_num)
+            else:
+                by_fd[fd].pump()
+    stats = " ".join(f"q{q.queue_num}:released={q.released},max_held={q.max_held},"
+                     f"outage_dropped={q.dropped}" for q in dqs)
     print(f"stopped {stats}", flush=True)
     for q in dqs:
         q.nfq.unbind()
     return 0
+
+
+def _control(line: str, by_num: dict[int, DelayQueue]) -> None:
+    """Router commands on stdin: `hold QUEUE LIMIT_PACKETS` (outage) / `release QUEUE`."""
+    parts = line.split()
+    try:
+        q = by_num[int(parts[1])]
+        if parts[0] == "hold":
+            q.hold_limit = max(0, int(parts[2]))
+        elif parts[0] == "release":
+            q.hold_limit = None
+        else:
+            raise ValueError(parts[0])
+    except (IndexError, KeyError, ValueError):
+        print(f"delay stage: bad control line {line.strip()!r}", file=sys.stderr, flush=True)
 
 
 def _queue_arg(s: str) -> tuple[int, float]:

@@ -11,6 +11,10 @@ network namespaces of the host (so one-way delays are measured directly).
   sink can check order (--check).
 - udp-echo --port P: echoes datagrams, adding its receive time.
 - udp-probe --dst IP --port P --count N --interval S: one-way and round-trip delays.
+- udp-flood --dst IP --port P --count N --pps R --size B / udp-sink --port P: sequence-
+  numbered datagrams; the sink reports whether they arrived in order.
+- zquery --connect EP [--cmd start|stop|seek --t-s T] [--duration S]: the router's
+  control/capacity API; counts netem telemetry (decoded) received during S seconds.
 - zsub --listen EP --key K --out F: Zenoh subscriber: (arrival, seq, size) per message.
 - zpub --connect EP --key K --size B --duration S: Zenoh BLOCK publisher, seq-numbered.
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import signal
 import socket
@@ -167,6 +172,68 @@ def udp_probe(dst: str, port: int, count: int, interval: float, size: int) -> di
             "rtt_ms": rtt, "lost": lost}
 
 
+def udp_sink(port: int) -> dict[str, Any]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    s.bind(("0.0.0.0", port))
+    s.settimeout(0.2)
+    print("ready", flush=True)
+    seqs: list[int] = []
+    while not _stop:
+        try:
+            data, _ = s.recvfrom(4096)
+        except TimeoutError:
+            continue
+        seqs.append(struct.unpack("!q", data[:8])[0])
+    return {"kind": "udp-sink", "received": len(seqs),
+            "in_order": all(a < b for a, b in itertools.pairwise(seqs)),
+            "first": seqs[0] if seqs else None, "last": seqs[-1] if seqs else None}
+
+
+def udp_flood(dst: str, port: int, count: int, pps: float, size: int) -> dict[str, Any]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t0 = time.monotonic()
+    pad = bytes(max(0, size - 8))
+    for i in range(count):
+        wait = t0 + i / pps - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        s.sendto(struct.pack("!q", i) + pad, (dst, port))
+    return {"kind": "udp-flood", "sent": count, "seconds": time.monotonic() - t0}
+
+
+def zquery(connect: str, cmd: str | None, t_s: float | None,
+           listen_s: float) -> dict[str, Any]:
+    import msgpack
+
+    from wire import keys
+    from wire.schemas import decode_telemetry
+    from wire.session import open_session, query_msgpack
+
+    sess = open_session([], [connect])
+    kinds: dict[str, int] = {}
+
+    def on_tel(sample: Any) -> None:
+        t = decode_telemetry(sample.payload.to_bytes())
+        kinds[t.kind] = kinds.get(t.kind, 0) + 1
+
+    tel = sess.declare_subscriber("telemetry/netem/**", on_tel)
+    time.sleep(0.3)
+    out: dict[str, Any] = {"kind": "zquery"}
+    if cmd:
+        payload = msgpack.packb({"cmd": cmd, **({"t_s": t_s} if t_s is not None else {})})
+        for rep in sess.get(keys.control("netem", "cmd"), payload=payload, timeout=2.0):
+            if rep.ok is not None:
+                out["cmd_reply"] = msgpack.unpackb(rep.ok.payload.to_bytes())
+        time.sleep(0.3)
+    out["capacity"] = query_msgpack(sess, keys.NETEM_CAPACITY, 2.0)
+    time.sleep(listen_s)
+    tel.undeclare()
+    out["telemetry_kinds"] = kinds
+    sess.close()
+    return out
+
+
 def zsub(listen: str, key: str) -> dict[str, Any]:
     from wire.session import open_session
 
@@ -214,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m netem.probes", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("kind", choices=["tcp-sink", "tcp-bulk", "udp-echo", "udp-probe", "zsub",
-                                     "zpub"])
+                                     "zpub", "udp-sink", "udp-flood", "zquery"])
     ap.add_argument("--dst")
     ap.add_argument("--port", type=int, default=5201)
     ap.add_argument("--duration", type=float)
@@ -227,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen")
     ap.add_argument("--connect")
     ap.add_argument("--key", default="fidelity/blk")
+    ap.add_argument("--pps", type=float, default=1000.0)
+    ap.add_argument("--cmd", choices=["start", "stop", "seek"])
+    ap.add_argument("--t-s", type=float)
     a = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
@@ -238,6 +308,12 @@ def main(argv: list[str] | None = None) -> int:
         res = udp_echo(a.port)
     elif a.kind == "udp-probe":
         res = udp_probe(a.dst, a.port, a.count, a.interval, a.size)
+    elif a.kind == "udp-sink":
+        res = udp_sink(a.port)
+    elif a.kind == "udp-flood":
+        res = udp_flood(a.dst, a.port, a.count, a.pps, a.size)
+    elif a.kind == "zquery":
+        res = zquery(a.connect, a.cmd, a.t_s, a.duration or 0.0)
     elif a.kind == "zsub":
         res = zsub(a.listen, a.key)
     else:

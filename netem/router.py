@@ -68,7 +68,10 @@ class _Dir:
     name: str
     dev: str
     sched: DirectionSchedule
+    queue_num: int = 0
     limit_bytes: int = 0
+    leaf_handle: int = 10
+    in_outage: bool = False
     last: tc.Counters | None = None
     last_drops: int = 0
     change: RateChange | None = None
@@ -93,8 +96,9 @@ class Router:
         self.s = s
         self.log = log or (lambda msg: print(f"netem: {msg}", file=sys.stderr, flush=True))
         self.clock = TraceClock()
-        self.dirs = [_Dir("up", s.edge_if, DirectionSchedule("up", s.up, s.share)),
-                     _Dir("down", s.dev_if, DirectionSchedule("down", s.down, s.share))]
+        self.dirs = [
+            _Dir("up", s.edge_if, DirectionSchedule("up", s.up, s.share), s.queue_num),
+            _Dir("down", s.dev_if, DirectionSchedule("down", s.down, s.share), s.queue_num + 1)]
         self.path = "nfqueue"
         self.batch: tc.TcBatch | None = None
         self.stage: subprocess.Popen | None = None
@@ -145,13 +149,18 @@ class Router:
         loss = f" loss {self.s.loss * 100:.4f}%" if self.s.loss > 0 else ""
         return f"netem delay {self.s.delay_ms:.3f}ms limit {limit_pk}{loss}"
 
+    def _normal_leaf(self, d: _Dir) -> str:
+        return self._leaf() or f"bfifo limit {d.limit_bytes}"
+
     def _install_shapers(self) -> None:
         assert self.batch is not None
         for d in self.dirs:
             ch = d.sched.rate_at(self.clock.now(time.monotonic()))
-            d.limit_bytes = self.s.queue_bytes or tc.queue_limit_bytes(ch.applied_bps,
-                                                                       self.s.queue_ms)
-            lines = tc.htb_setup_cmds(d.dev, ch.applied_bps, d.limit_bytes, self._leaf())
+            # starting in an outage: install at the trace's top rate; serve() applies the outage
+            rate = ch.applied_bps or float(d.sched.trace.bps.max()) * self.s.share or 1e6
+            d.limit_bytes = self.s.queue_bytes or tc.queue_limit_bytes(rate, self.s.queue_ms)
+            d.leaf_handle, d.in_outage, d.change = 10, False, None
+            lines = tc.htb_setup_cmds(d.dev, rate, d.limit_bytes, self._leaf())
             for line in lines:   # verified one by one so a bad setup fails loudly
                 p = tc.run(["tc", *line.split()], check=False)
                 if p.returncode != 0:
@@ -172,7 +181,7 @@ class Router:
         self.stage = subprocess.Popen(
             [sys.executable, "-m", "netem.delay", "--queue", f"{s.queue_num}:{s.delay_ms}",
              "--queue", f"{s.queue_num + 1}:{s.delay_ms}"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.stage.stdout is not None
         line = self.stage.stdout.readline().strip()
         if line != "ready":
@@ -289,21 +298,28 @@ class Router:
         """Sample counters, change rates (one batch write), then record and publish."""
         assert self.batch is not None
         samples = [tc.read_counters(d.dev) for d, _ in changes]
-        lines = []
+        lines: list[str] = []
+        releases: list[_Dir] = []
         for d, ch in changes:
+            if ch.applied_bps <= 0:
+                if not d.in_outage:
+                    lines.append(self._enter_outage(d))
+                continue
             lines.append(tc.htb_change_cmd(d.dev, ch.applied_bps))
-            if self.s.queue_bytes is None and ch.trace_bps > 0 and self.path == "nfqueue":
-                lim = tc.queue_limit_bytes(ch.applied_bps, self.s.queue_ms)
-                if lim != d.limit_bytes:
-                    lines.append(tc.bfifo_change_cmd(d.dev, lim))
-                    d.limit_bytes = lim
-        try:
-            self.batch.send(*lines)
-        except (RuntimeError, OSError) as e:
-            self.log(f"tc batch failed ({e}); restarting it")
-            self.faults += 1
-            self.batch = tc.TcBatch()
-            self.batch.send(*lines)
+            if self.s.queue_bytes is None and self.path == "nfqueue":
+                d.limit_bytes = tc.queue_limit_bytes(ch.applied_bps, self.s.queue_ms)
+            if d.in_outage:   # fresh leaf with the normal queue, then let held packets go
+                d.in_outage = False
+                d.leaf_handle = 30 - d.leaf_handle
+                lines.append(tc.leaf_replace_cmd(d.dev, d.leaf_handle, self._normal_leaf(d)))
+                releases.append(d)
+            elif self.path == "nfqueue" and self.s.queue_bytes is None:
+                lines.append(tc.bfifo_change_cmd(d.dev, d.limit_bytes, d.leaf_handle))
+        self._send(lines)
+        if releases:
+            time.sleep(0.002)   # let tc apply the new leaf before the held packets arrive
+            for d in releases:
+                self._stage_ctl(f"release {d.queue_num}")
         cpu_now = self._cpu_total()
         for (d, ch), c in zip(changes, samples, strict=True):
             self._record(d, c, cpu_now - cpu_prev, time.monotonic() - cpu_t_prev)
@@ -315,6 +331,34 @@ class Router:
         if errs:
             self.tc_errors += len(errs)
             self.log(f"tc: {' | '.join(errs[-3:])}")
+
+    def _enter_outage(self, d: _Dir) -> str:
+        """Outage: the stage holds arrivals; the shaper's leaf becomes a zero-length queue
+        (its packets are dropped; the class keeps its rate, so no token debt)."""
+        d.in_outage = True
+        self._stage_ctl(f"hold {d.queue_num} {max(1, d.limit_bytes // tc.MTU_FRAME)}")
+        d.leaf_handle = 30 - d.leaf_handle
+        return tc.leaf_replace_cmd(d.dev, d.leaf_handle, "bfifo limit 0")
+
+    def _stage_ctl(self, line: str) -> None:
+        if self.stage is not None and self.stage.stdin is not None:
+            try:
+                self.stage.stdin.write(line + "\n")
+                self.stage.stdin.flush()
+            except OSError as e:
+                raise RouterFaultError(f"NFQUEUE delay stage is gone ({e})") from None
+
+    def _send(self, lines: list[str]) -> None:
+        assert self.batch is not None
+        if not lines:
+            return
+        try:
+            self.batch.send(*lines)
+        except (RuntimeError, OSError) as e:
+            self.log(f"tc batch failed ({e}); restarting it")
+            self.faults += 1
+            self.batch = tc.TcBatch()
+            self.batch.send(*lines)
 
     def _record(self, d: _Dir, c: tc.Counters | None, cpu_s: float, wall_s: float) -> None:
         prev, ch = d.last, d.change

@@ -6,9 +6,13 @@ and a link share into rate changes: `due(trace_t)` returns the change to apply n
 The router calls it on every wake-up and sleeps until `next_change_trace_s` (converted to
 wall time by the clock). Nothing here touches the system: tests drive it with a fake clock.
 
-Outage policy: a zero-capacity interval is applied as `OUTAGE_RATE_BPS` (HTB cannot hold a
-class at 0): the queue then holds packets up to its droptail limit (it keeps the limit in
-force before the outage) and drops the rest; when capacity returns the queue drains first.
+Outage policy (zero-capacity intervals, `applied_bps == 0`; carried out by `netem.router`):
+nothing is delivered. HTB cannot run a class at ~0 without debt: one packet sent at a tiny
+rate costs seconds of tokens, which stalls the link long after the outage (measured: 10 s
+after a 1.5 s outage at 1 kbit/s). So the class keeps its rate and the leaf is swapped for a
+zero-length droptail queue (what the shaper held is dropped, arrivals are dropped); on the
+NFQUEUE path the delay stage holds arrivals in order up to the queue limit (in packets of
+1514 B) and releases them when capacity returns, so short outages stall rather than drop.
 """
 
 from __future__ import annotations
@@ -17,8 +21,6 @@ import math
 from dataclasses import dataclass
 
 from traces import Trace
-
-OUTAGE_RATE_BPS = 1000.0   # 125 B/s: less than one 1514-byte packet per 12 s
 
 
 @dataclass
@@ -59,7 +61,7 @@ class TraceClock:
 
 @dataclass(frozen=True)
 class RateChange:
-    """One rate to apply: `applied_bps` on the link = share × `trace_bps` (outage floor)."""
+    """One rate to apply: `applied_bps` on the link = share × `trace_bps` (0 = outage)."""
 
     direction: str
     trace_s: float
@@ -72,24 +74,21 @@ class RateChange:
 class DirectionSchedule:
     """Rate changes for one direction ("up" or "down")."""
 
-    def __init__(self, direction: str, trace: Trace, share: float = 1.0,
-                 outage_rate_bps: float = OUTAGE_RATE_BPS) -> None:
+    def __init__(self, direction: str, trace: Trace, share: float = 1.0) -> None:
         if direction not in ("up", "down"):
             raise ValueError(f"direction {direction!r}: expected up or down")
         if not (share > 0 and math.isfinite(share)):
             raise ValueError(f"link share must be > 0, got {share!r}")
         self.direction, self.trace, self.share = direction, trace, share
-        self.outage_rate_bps = outage_rate_bps
         self.current: RateChange | None = None
 
     def rate_at(self, trace_s: float) -> RateChange:
         """The change that applies at trace time `trace_s` (does not alter state)."""
         bps, nxt = self.trace.segment_at(trace_s)
-        applied = bps * self.share
         return RateChange(
             direction=self.direction, trace_s=trace_s,
             interval=self.trace.interval_index(trace_s), trace_bps=bps,
-            applied_bps=applied if applied > 0 else self.outage_rate_bps,
+            applied_bps=bps * self.share,
             next_change_trace_s=nxt,
         )
 

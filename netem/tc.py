@@ -57,9 +57,14 @@ def htb_change_cmd(dev: str, rate_bps: float) -> str:
     return f"class change dev {dev} parent 1: classid 1:10 htb {class_args(rate_bps)}"
 
 
-def bfifo_change_cmd(dev: str, limit_bytes: int) -> str:
-    """Batch line changing the droptail limit."""
-    return f"qdisc change dev {dev} parent 1:10 handle 10: bfifo limit {int(limit_bytes)}"
+def bfifo_change_cmd(dev: str, limit_bytes: int, handle: int = 10) -> str:
+    """Batch line changing the droptail limit of the leaf `handle`."""
+    return f"qdisc change dev {dev} parent 1:10 handle {handle}: bfifo limit {int(limit_bytes)}"
+
+
+def leaf_replace_cmd(dev: str, handle: int, leaf: str) -> str:
+    """Batch line grafting a new leaf qdisc (a new handle: the old leaf and its packets go)."""
+    return f"qdisc replace dev {dev} parent 1:10 handle {handle}: {leaf}"
 
 
 def run(cmd: list[str], check: bool = True, timeout: float = 10.0) -> subprocess.CompletedProcess:
