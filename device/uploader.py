@@ -160,6 +160,9 @@ class Uploader:
         self.window_s, self.share, self.budget = window_s, share, budget
         self.policy, self.inertial = policy, inertial
         self.tel = telemetry or NullSink()
+        if clock is None:   # wall clock since construction (acks arrive between ticks)
+            t_origin = time.monotonic()
+            clock = lambda: time.monotonic() - t_origin  # noqa: E731
         self._clock = clock
         self.retx_s = retx_s if retx_s is not None else max(5.0, 5 * window_s)
         self.alpha = ewma_alpha
@@ -188,8 +191,8 @@ class Uploader:
 
     # ---------------------------------------------------------------- device → uploader
     def now(self) -> float:
-        """The clock used for ack timing (the link's time, or the last tick's time)."""
-        return self._clock() if self._clock else self._now
+        """The clock for ack timing and resend timeouts (the link's time, or wall time)."""
+        return self._clock()
 
     def on_keyframe(self, kf: Any, covis: Mapping[int, int] | None = None) -> None:
         """Register a new keyframe as an upload candidate (size = its encoded message)."""

@@ -4,8 +4,10 @@ Variables: one Pose3 per keyframe (T_w_c, world ← rectified left camera). Fact
 - prior on the first keyframe (fixes the gauge) at its device estimate;
 - odometry/covisibility BetweenFactorPose3 from the device's own estimates,
   T_a_b = T_w_a⁻¹ T_w_b, to each covisible keyframe already in the graph (weight w = shared map
-  points: σ scaled by sqrt(w_ref / w), w capped) and to the nearest earlier keyframe;
-- loop BetweenFactorPose3 from PnP verification, with a Huber robust kernel;
+  points: σ scaled by sqrt(w_ref / min(w, w_ref)), i.e. weakly covisible pairs count less)
+  and to the nearest earlier keyframe;
+- loop BetweenFactorPose3 from PnP verification (σ 0.005 rad / 1 cm: a verified PnP with tens
+  of inliers is more precise than a chain of odometry links), Huber kernel k = 3;
 - a weak prior (σ 10 m / 1 rad) on a keyframe that has no factor to the graph yet.
 `update(n_iter)` runs iSAM2; `poses()` returns the current estimate.
 """
@@ -27,8 +29,8 @@ def _sigmas(rot_rad: float, trans_m: float) -> gtsam.noiseModel.Base:
 class GlobalPoseGraph:
     """Incremental pose graph over keyframe ids (see module doc)."""
 
-    def __init__(self, odo_rot_sigma: float = 0.01, odo_trans_sigma: float = 0.02,
-                 loop_rot_sigma: float = 0.02, loop_trans_sigma: float = 0.05,
+    def __init__(self, odo_rot_sigma: float = 0.01, odo_trans_sigma: float = 0.03,
+                 loop_rot_sigma: float = 0.005, loop_trans_sigma: float = 0.01,
                  covis_ref: int = 50, max_links: int = 6):
         self.odo = (odo_rot_sigma, odo_trans_sigma)
         self.loop = (loop_rot_sigma, loop_trans_sigma)
@@ -81,7 +83,7 @@ class GlobalPoseGraph:
             init = T
         for other, w in links.items():
             T_o_k = np.linalg.inv(self._device_T[other]) @ T
-            scale = float(np.sqrt(self.covis_ref / min(max(w, 1.0), 4.0 * self.covis_ref)))
+            scale = float(np.sqrt(self.covis_ref / min(max(w, 1.0), self.covis_ref)))
             self._new.add(gtsam.BetweenFactorPose3(
                 other, kf_id, _pose3(T_o_k), _sigmas(self.odo[0] * scale, self.odo[1] * scale)))
             self.n_factors += 1
@@ -96,7 +98,7 @@ class GlobalPoseGraph:
         if a not in self._device_T or b not in self._device_T:
             raise KeyError(f"loop {a}-{b}: keyframe not in the graph")
         noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(1.345), _sigmas(*self.loop))
+            gtsam.noiseModel.mEstimator.Huber.Create(3.0), _sigmas(*self.loop))
         self._new.add(gtsam.BetweenFactorPose3(a, b, _pose3(T_a_b), noise))
         self.n_loops += 1
         self.n_factors += 1
