@@ -49,12 +49,43 @@ class _Cfg:
 
 
 def _best_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    best, out = math.inf, None
+    """(best wall ms, result); the best process-CPU ms goes to _best_ms.cpu_ms."""
+    best, best_cpu, out = math.inf, math.inf, None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
+        best_cpu = min(best_cpu, time.process_time() - c)
         best = min(best, time.perf_counter() - t)
+    _best_ms.cpu_ms = best_cpu * 1e3       # type: ignore[attr-defined]
     return best * 1e3, out
+
+
+def single_thread_blas() -> bool:
+    """Ask numpy's bundled OpenBLAS for one thread (small matrices: threads only add
+    contention, badly so on a loaded machine). Best effort; True if it worked."""
+    import ctypes
+    import glob
+    import os
+
+    libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
+    for lib in glob.glob(os.path.join(libdir, "*openblas*")):
+        try:
+            handle = ctypes.CDLL(lib)
+            for fn in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_",
+                       "openblas_set_num_threads"):
+                if hasattr(handle, fn):
+                    getattr(handle, fn)(1)
+                    return True
+        except OSError:
+            continue
+    return os.environ.get("OPENBLAS_NUM_THREADS") == "1"
+
+
+def _load() -> float | None:
+    try:
+        return float(Path("/proc/loadavg").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _snapshots(graph_ids: list[int], rho: int, n: int) -> list[int]:
@@ -93,6 +124,8 @@ def _unc3(g: PoseGraph, k: int, k_loc: list[int]) -> float | None:
 
 def run(args: Any) -> dict[str, Any]:
     """Run the benchmark; returns the result dict (prints a table unless args.json)."""
+    blas_1 = single_thread_blas()
+    load_before = _load()
     quick = bool(getattr(args, "quick", False))
     tiny = bool(getattr(args, "tiny", False))      # tests only: one small case
     graph_file = getattr(args, "graph", None)
@@ -126,9 +159,12 @@ def run(args: Any) -> dict[str, Any]:
             l_f = 9 if l_loc == 10 else 10
             row: dict[str, Any] = {"rho": rho, "l_loc": l_loc, "l_f": l_f}
             ms: dict[str, list[float]] = {p: [] for p in policies}
+            cpu: dict[str, list[float]] = {p: [] for p in policies}
             unc: dict[str, list[float | None]] = {p: [] for p in policies}
             t_ex, t_di, err_ex, err_ap, same = [], [], 0.0, 0.0, True
             refused = False
+            c_ex: list[float] = []
+            c_di: list[float] = []
             for pos in snaps:
                 g, k = graphs[pos], ids[pos]
                 cands, pool = ids[pos - rho: pos], ids[: pos - rho]
@@ -141,17 +177,20 @@ def run(args: Any) -> dict[str, Any]:
                                           1 if name == "bruteforce" else repeats)
                     except TooManyCombinationsError:
                         refused = True
-                        ms["bruteforce"], unc["bruteforce"] = [], []
+                        ms["bruteforce"], unc["bruteforce"], cpu["bruteforce"] = [], [], []
                         continue
                     ms[name].append(t)
+                    cpu[name].append(_best_ms.cpu_ms)   # type: ignore[attr-defined]
                     unc[name].append(sel.unc)
                 comp = local_component(g, k, cands)
                 W, wa = g.weight_matrix(comp), g.weight_to_set(comp, [k])
                 te, r_ex = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n),
                                     2 * repeats)
+                c_ex.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
                 td, r_di = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n,
                                                                      mode="off"),
                                     2 if quick else 3)
+                c_di.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
                 t_ex.append(te)
                 t_di.append(td)
                 same &= abs(r_ex.logdet - r_di.logdet) <= 1e-9
@@ -160,6 +199,12 @@ def run(args: Any) -> dict[str, Any]:
                 err_ap = max(err_ap, chk["max_abs_err_approx"])
             row["ms_per_selection"] = {p: round(statistics.median(v), 3) for p, v in ms.items()
                                        if v}
+            row["cpu_ms_per_selection"] = {p: round(statistics.median(v), 3)
+                                           for p, v in cpu.items() if v}
+            row["alg2_cpu_ms_reuse"] = round(statistics.median(c_ex), 3)
+            row["alg2_cpu_ms_direct"] = round(statistics.median(c_di), 3)
+            row["reuse_speedup_cpu"] = round(statistics.median(c_di)
+                                             / statistics.median(c_ex), 2)
             row["bruteforce"] = "ran" if ms["bruteforce"] else "refused (over 50000 combinations)"
             row["alg2_ms_reuse"] = round(statistics.median(t_ex), 3)
             row["alg2_ms_direct"] = round(statistics.median(t_di), 3)
@@ -176,25 +221,40 @@ def run(args: Any) -> dict[str, Any]:
                 headline = row
     gaps = _bruteforce_gaps(full, ids, quick, tiny)
     upload = _upload_bench(full, ids, repeats, tiny)
-    a_gap = max(gaps["problem3"]["adaptslam"]["max"], gaps["problem1"]["adaptslam"]["max"])
+    gap1 = gaps["problem1"]["adaptslam"]["max"]
+    gap3 = gaps["problem3"]["adaptslam"]["max"]
     res: dict[str, Any] = {
         "source": source,
         "quick": quick,
+        "machine": {"load_avg_1min_before": load_before, "load_avg_1min_after": _load(),
+                    "openblas_single_thread": blas_1,
+                    "timing": "wall ms = best of repeats (median over snapshots); cpu ms = "
+                              "process CPU time, same protocol"},
+        "reuse_speedup_cpu": headline.get("reuse_speedup_cpu"),
+        "cpu_ms_per_selection": headline.get("cpu_ms_per_selection", {}),
         "reuse_speedup": headline.get("reuse_speedup"),
         "reuse_max_abs_err": max(r["reuse_max_abs_err"] for r in grid),
         "approx_max_abs_err": max(r["approx_max_abs_err"] for r in grid),
-        "adaptslam_over_bruteforce_unc_gap": a_gap,
+        "adaptslam_over_bruteforce_unc_gap": gap1,
+        "adaptslam_over_bruteforce_unc_gap_problem3": gap3,
+        "adaptslam_over_bruteforce_unc_gap_note": "max over brute-force instances of "
+        "(Unc_adaptslam − Unc_bf)/|Unc_bf|; headline = Problem 1 (K_loc and K_fixed jointly), "
+        "_problem3 = K_loc only with k anchored",
         "ms_per_selection": headline.get("ms_per_selection", {}),
         "headline_case": {k: headline.get(k) for k in ("rho", "l_loc", "l_f")},
         "bruteforce_gaps": gaps,
         "upload": upload,
         "grid": grid,
         "targets": {
-            "reuse_speedup_ge_10": (headline.get("reuse_speedup") or 0) >= 10,
+            "reuse_speedup_ge_10_wall": (headline.get("reuse_speedup") or 0) >= 10,
+            "reuse_speedup_ge_10_cpu": (headline.get("reuse_speedup_cpu") or 0) >= 10,
             "reuse_identical_1e-9": max(r["reuse_max_abs_err"] for r in grid) <= 1e-9,
-            "adaptslam_gap_le_2pct": a_gap <= 0.02,
-            "adaptslam_le_5ms": headline.get("ms_per_selection", {}).get("adaptslam", 1e9)
-            <= 5.0,
+            "adaptslam_gap_le_2pct_problem1": gap1 is not None and gap1 <= 0.02,
+            "adaptslam_gap_le_2pct_problem3": gap3 is not None and gap3 <= 0.02,
+            "adaptslam_le_5ms_wall": headline.get("ms_per_selection", {}).get(
+                "adaptslam", 1e9) <= 5.0,
+            "adaptslam_le_5ms_cpu": headline.get("cpu_ms_per_selection", {}).get(
+                "adaptslam", 1e9) <= 5.0,
         },
     }
     if not getattr(args, "json", False):
@@ -256,6 +316,7 @@ def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = Fa
         budget = 0.5 * sum(sizes[c] for c in cands)
         glob: dict[str, float | None] = {}
         ms: dict[str, float] = {}
+        cpu_up: dict[str, float] = {}
         for name in POLICY_MODULES:
             if name == "bruteforce" and label == "timing":
                 continue
@@ -264,6 +325,7 @@ def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = Fa
                              pol.select_upload(g, c, e, sizes, b),
                              1 if name == "bruteforce" else repeats)
             ms[name] = round(t, 3)
+            cpu_up[name] = round(_best_ms.cpu_ms, 3)  # type: ignore[attr-defined]
             try:
                 glob[name] = uncertainty(g, [x for x in [*edge, *up] if x != edge[0]],
                                          [edge[0]])
@@ -272,6 +334,7 @@ def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = Fa
         if label == "timing":
             out["rho"] = rho
             out["ms_per_selection"] = ms
+            out["cpu_ms_per_selection"] = cpu_up
         else:
             ref = glob["bruteforce"]
             out["gap_rho"] = rho
@@ -295,6 +358,13 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(f"{r['rho']:>4} {r['l_loc']:>5} {cells} {r['alg2_ms_reuse']:>10.2f} "
                      f"{r['alg2_ms_direct']:>8.2f} {r['reuse_speedup']:>7.1f} "
                      f"{r['reuse_max_abs_err']:>9.1e} {r['approx_max_abs_err']:>10.2e}")
+    lines += ["", "CPU ms (process time, same protocol): adaptslam select_local | Alg. 2 reuse"
+              " | Alg. 2 direct | speed-up"]
+    for r in res["grid"]:
+        lines.append(f"  rho={r['rho']:>3} l_loc={r['l_loc']:>2}: "
+                     f"{r['cpu_ms_per_selection'].get('adaptslam', float('nan')):8.2f} | "
+                     f"{r['alg2_cpu_ms_reuse']:8.2f} | {r['alg2_cpu_ms_direct']:8.2f} | "
+                     f"{r['reuse_speedup_cpu']:5.1f}x")
     lines += ["", "mean Unc (scalar −log det L̃, lower is better) per case:"]
     for r in res["grid"]:
         u = ", ".join(f"{p}={v:.2f}" for p, v in r["mean_unc"].items())
@@ -308,8 +378,9 @@ def format_table(res: dict[str, Any]) -> str:
                           for p, v in gp.items() if p != "cases")
         lines.append(f"  {label} cases {gp['cases']}: {cells}")
     up = res["upload"]
-    lines += ["", f"upload (Problem 2), rho={up['rho']}: ms "
+    lines += ["", f"upload (Problem 2), rho={up['rho']}: wall ms "
               + ", ".join(f"{p}={v}" for p, v in up["ms_per_selection"].items()),
+              "  cpu ms " + ", ".join(f"{p}={v}" for p, v in up["cpu_ms_per_selection"].items()),
               f"upload global-Unc gap to brute force (rho={up['gap_rho']}): "
               + ", ".join(f"{p}={v}" for p, v in up["gap_vs_bruteforce"].items())]
     t = res["targets"]
@@ -317,8 +388,14 @@ def format_table(res: dict[str, Any]) -> str:
     lines += ["", f"headline (rho={hc['rho']}, l_loc={hc['l_loc']}): "
               f"reuse speed-up {res['reuse_speedup']}x, "
               f"reuse max |err| {res['reuse_max_abs_err']:.1e}, approx max |err| "
-              f"{res['approx_max_abs_err']:.2e}, AdaptSLAM gap "
-              f"{res['adaptslam_over_bruteforce_unc_gap']:.4%}, AdaptSLAM "
-              f"{res['ms_per_selection'].get('adaptslam')} ms",
+              f"{res['approx_max_abs_err']:.2e}, AdaptSLAM gap to brute force: Problem 1 "
+              f"{res['adaptslam_over_bruteforce_unc_gap']:.4%}, Problem 3 "
+              f"{res['adaptslam_over_bruteforce_unc_gap_problem3']:.4%}; AdaptSLAM "
+              f"{res['ms_per_selection'].get('adaptslam')} ms wall, "
+              f"{res['cpu_ms_per_selection'].get('adaptslam')} ms CPU; reuse speed-up CPU "
+              f"{res['reuse_speedup_cpu']}x",
+              f"machine: load avg {res['machine']['load_avg_1min_before']} → "
+              f"{res['machine']['load_avg_1min_after']} (2 cores), OpenBLAS 1 thread: "
+              f"{res['machine']['openblas_single_thread']}",
               "targets: " + ", ".join(f"{k}={'met' if v else 'NOT met'}" for k, v in t.items())]
     return "\n".join(lines)

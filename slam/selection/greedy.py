@@ -26,9 +26,11 @@ import numpy as np
 
 from slam.selection.reuse import (
     approx_gains,
+    chol_batched,
     direct_gains,
     exact_gains,
     grow_inverse,
+    inv_batched,
     logdet_or_ninf,
     reduced_from_weights,
 )
@@ -76,7 +78,7 @@ def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
         M = -Wb
         d = np.arange(frees.shape[1])
         M[:, d, d] = Wb.sum(axis=2) + wa[frees]
-        return np.linalg.inv(M)
+        return inv_batched(M)
     return np.stack([grow_inverse(B, a[i], float(w[i])) for i, B in enumerate(parent_Bs)])
 
 
@@ -210,7 +212,7 @@ def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 8
             total += float(ub[top])
             alive[top] = False
             A_cur[np.diag_indices(m)] += Wfp[:, top]
-            B = np.linalg.inv(A_cur)
+            B = inv_batched(A_cur[None])[0]
             fresh[:] = False
             continue
         stale = order[~fresh[order]][:batch]
@@ -232,5 +234,5 @@ def _logdet_M(B: np.ndarray, a: np.ndarray) -> np.ndarray:
     M = r[:, :, None] * B[order[:, :, None], order[:, None, :]] * r[:, None, :]
     idx = np.arange(s)
     M[:, idx, idx] += 1.0
-    L = np.linalg.cholesky(M)
+    L = chol_batched(M)
     return 2.0 * np.log(L[:, idx, idx]).sum(axis=1)

@@ -32,6 +32,28 @@ import numpy as np
 
 _TRIL_CACHE: dict[int, np.ndarray] = {}
 
+try:   # numpy's batched LAPACK gufuncs without the Python wrapper overhead (~10 µs a call)
+    from numpy.linalg import _umath_linalg as _ul
+
+    def chol_batched(P: np.ndarray) -> np.ndarray:
+        """Lower Cholesky factors of a stack of SPD matrices (LinAlgError if one is not)."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            L = _ul.cholesky_lo(P, signature="d->d")
+        if np.isnan(L[..., -1, -1]).any():
+            return np.linalg.cholesky(P)          # raises LinAlgError with numpy's message
+        return L
+
+    def inv_batched(M: np.ndarray) -> np.ndarray:
+        """Inverses of a stack of non-singular matrices."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            out = _ul.inv(M, signature="d->d")
+        if not np.isfinite(out).all():
+            return np.linalg.inv(M)
+        return out
+except (ImportError, AttributeError, TypeError):   # pragma: no cover - other numpy builds
+    chol_batched = np.linalg.cholesky
+    inv_batched = np.linalg.inv
+
 
 def _gather(Bs: np.ndarray, st: np.ndarray, a: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -74,7 +96,7 @@ def exact_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) ->
         P[:, :s, s] = r
         P[:, s, :s] = r
         P[:, s, s] = aS.sum(axis=1) + 1.0
-        L = np.linalg.cholesky(P)
+        L = chol_batched(P)
         logdet_M = 2.0 * np.log(L[:, idx, idx]).sum(axis=1)
         last = L[:, s, :s]
         rMr = np.einsum("ij,ij->i", last, last)
