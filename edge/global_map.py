@@ -53,9 +53,17 @@ class DeviceMap:
         self.last_seen = 0.0
         self.last_sent_version = 0
         self.last_sent_at = -1e18
+        self.last_seq_time: float | None = None    # device sequence time of its last heartbeat
+        self.last_seq_at = 0.0                     # service clock when it arrived
 
     def __contains__(self, kf_id: object) -> bool:
         return kf_id in self.kfs
+
+    def seq_time(self, now: float) -> float:
+        """The device's sequence time now, from its last heartbeat (service clock if none)."""
+        if self.last_seq_time is None:
+            return now
+        return self.last_seq_time + (now - self.last_seq_at)
 
     def insert(self, kf: KeyframeUpload, detect: bool = True) -> list[LoopCandidate]:
         """Add a (new) keyframe; returns verified loops found for it (already added)."""

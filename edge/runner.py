@@ -66,7 +66,8 @@ def run_edge(cfg: RunnerConfig, stop: threading.Event | None = None) -> dict[str
     data = open_session(cfg.listen, cfg.connect)
     mgmt = open_session(cfg.mgmt_listen, cfg.mgmt_connect) if (
         cfg.mgmt_listen or cfg.mgmt_connect) else None
-    tel: TelemetrySink = ZenohTelemetrySink(mgmt, "edge", "edge") if mgmt else NullSink()
+    def tel(dev: str) -> TelemetrySink:
+        return ZenohTelemetrySink(mgmt, "edge", dev) if mgmt is not None else NullSink()
     store = EdgeStore(cfg.store) if cfg.store else None
     inbox: queue.Queue = queue.Queue(maxsize=cfg.max_inbox)
     extra: dict[str, int] = {}

@@ -58,12 +58,19 @@ class EdgeService:
     device freed after a timeout is still reloaded when it comes back)."""
 
     def __init__(self, endpoint: Endpoint, store: EdgeStore | None,
-                 params: EdgeParams | None = None, telemetry: TelemetrySink | None = None,
+                 params: EdgeParams | None = None,
+                 telemetry: TelemetrySink | Callable[[str], TelemetrySink] | None = None,
                  clock: Callable[[], float] = time.monotonic, log_every: int = 1000):
         self.ep = endpoint
         self.store = store if store is not None else EdgeStore(":memory:")
         self.p = params or EdgeParams()
-        self.tel = telemetry or NullSink()
+        # telemetry per device: a factory device_id -> sink, or one sink for all devices
+        if callable(telemetry) and not hasattr(telemetry, "emit"):
+            self._tel_factory: Callable[[str], TelemetrySink] = telemetry
+        else:
+            one: TelemetrySink = telemetry if telemetry is not None else NullSink()  # type: ignore[assignment]
+            self._tel_factory = lambda _dev: one
+        self._tels: dict[str, TelemetrySink] = {}
         self.clock = clock
         self.maps: dict[str, DeviceMap] = {}
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -76,6 +83,16 @@ class EdgeService:
         """Subscribe to every device's uploads and map acks."""
         self.ep.subscribe(keys.KF_UP_ALL, self.handle)
         self.ep.subscribe(keys.MAP_ACK_ALL, self.handle)
+
+    def _tel(self, m: DeviceMap, kind: str, payload: dict) -> None:
+        """Emit for device m at the device's sequence time (estimated from its heartbeats)."""
+        sink = self._tels.get(m.device_id)
+        if sink is None:
+            sink = self._tels[m.device_id] = self._tel_factory(m.device_id)
+        try:
+            sink.emit(kind, m.seq_time(self.clock()), payload)
+        except Exception as e:   # telemetry must never stop the service
+            log.warning("telemetry %s failed: %s", kind, e)
 
     # ---------------------------------------------------------------- messages
     def _reject(self, reason: str, key: str, err: Exception | str) -> None:
@@ -146,7 +163,6 @@ class EdgeService:
 
     def _on_keyframe(self, kf: KeyframeUpload, raw: bytes) -> None:
         m = self._device(kf.device_id)
-        now = self.clock()
         if kf.kf_id in m:
             self.counters["duplicates"] += 1
         else:
@@ -154,7 +170,7 @@ class EdgeService:
             t0 = time.perf_counter()
             loops = m.insert(kf)
             self.counters["stored"] += 1
-            self.tel.emit("kf_event", now, {"kf_id": kf.kf_id, "event": "received"})
+            self._tel(m, "kf_event", {"kf_id": kf.kf_id, "event": "received"})
             for lc in loops:
                 self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,
                                     lc.T_cand_query, lc.inliers)
@@ -162,14 +178,16 @@ class EdgeService:
                 log.info("device %s: loop %d-%d (%d inliers)", kf.device_id, lc.cand_id,
                          lc.query_id, lc.inliers)
             m.optimise(self.p.loop_iters if loops else 1)
-            self.tel.emit("latency", now, {"stage": "edge_optimisation",
-                                           "ms": (time.perf_counter() - t0) * 1e3})
+            self._tel(m, "latency", {"stage": "edge_optimisation", "kf_id": kf.kf_id,
+                                     "loops": len(loops),
+                                     "ms": (time.perf_counter() - t0) * 1e3})
         ack = KfAck(kf.device_id, np.array([kf.kf_id]), m.version, len(m.kfs))
         self.ep.send(keys.ack(kf.device_id), encode(ack))
         self.counters["acks"] += 1
 
     def _on_map_ack(self, mack: MapAck) -> None:
         m = self._device(mack.device_id)
+        m.last_seq_time, m.last_seq_at = mack.seq_time_s, self.clock()
         self.counters["map_acks"] += 1
         if mack.map_version > m.version:
             # the device is ahead of this edge's history (should not happen with the store):
@@ -198,7 +216,8 @@ class EdgeService:
                 if now - m.last_seen > self.p.device_timeout_s:
                     del self.maps[dev]
                     self.counters["devices_freed"] += 1
-                    self.tel.emit("fault", now, {"what": "device_freed", "device": dev})
+                    self._tel(m, "fault", {"what": "device_freed", "device": dev})
+                    self._tels.pop(dev, None)
                     log.info("device %s: silent %.1f s, state freed", dev, now - m.last_seen)
         except Exception as e:
             self.counters["handler_errors"] += 1
@@ -213,7 +232,7 @@ class EdgeService:
         self.store.add_version(m.device_id, v, ids, poses)   # durable before sending
         self.counters["versions"] += 1
         for k in ids.tolist():
-            self.tel.emit("kf_event", now, {"kf_id": k, "event": "in_map"})
+            self._tel(m, "kf_event", {"kf_id": k, "event": "in_map"})
 
     def _downlink(self, m: DeviceMap, now: float) -> None:
         if m.version <= m.acked_version:
@@ -227,8 +246,7 @@ class EdgeService:
         if self.ep.send(keys.map_down(m.device_id), data):
             m.last_sent_version, m.last_sent_at = m.version, now
             self.counters["downlinks"] += 1
-            self.tel.emit("bytes", now, {"direction": "down", "bytes": len(data),
-                                         "window_s": 0.0})
+            self._tel(m, "bytes", {"direction": "down", "bytes": len(data), "window_s": 0.0})
 
     # ---------------------------------------------------------------- introspection
     def _publish_snapshot(self) -> None:

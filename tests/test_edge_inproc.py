@@ -18,6 +18,7 @@ from wire import keys
 from wire.codec import pack
 from wire.inproc import InProcLink
 from wire.schemas import encode
+from wire.telemetry import ListSink
 
 
 def _const(mbps: float, dur: float = 1000.0) -> Trace:
@@ -51,9 +52,17 @@ def _assert_complete(link: InProcEdgeLink, n: int, restarted: bool = False) -> N
 @pytest.mark.parametrize("budget", ["oracle", "estimated"])
 def test_loop_uploads_everything_and_merges_maps(budget: str) -> None:
     kfs = micro_keyframes()
-    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, budget=budget)
+    dev_tel, edge_tel = ListSink("device", "dev0"), ListSink("edge", "dev0")
+    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, budget=budget,
+                          telemetry=dev_tel, edge_telemetry=edge_tel)
     _play(link, kfs)
     _assert_complete(link, len(kfs))
+    ev = {(r.payload["kf_id"], r.payload["event"]) for r in edge_tel.of_kind("kf_event")}
+    assert all((k.id, "received") in ev and (k.id, "in_map") in ev for k in kfs)
+    assert {r.payload["stage"] for r in dev_tel.of_kind("latency")} >= {
+        "upload_selection", "link_transfer", "map_merge"}
+    assert sum(r.payload["bytes"] for r in dev_tel.of_kind("bytes")) == \
+        link.uploader.stats.sent_bytes
     if budget == "oracle":                                    # binding budget → ≥ 90 % use
         use = link.uploader.stats.link_use()
         assert use is not None and use >= 0.9, use
