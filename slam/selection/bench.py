@@ -219,6 +219,17 @@ def run(args: Any) -> dict[str, Any]:
             grid.append(row)
             if (rho, l_loc) == (60, 25) or tiny:
                 headline = row
+    if headline:   # the same selection with a plain greedy (H = 1): cost of the beam
+        pos = _snapshots(ids, headline["rho"], 1)[-1]
+        g1 = _prefix_graph(full, ids[: pos + 1])
+        c1, p1 = ids[pos - headline["rho"]: pos], ids[: pos - headline["rho"]]
+        for hh in (1, 5):
+            pol = get_policy("adaptslam", _Cfg(H=hh))
+            t, _ = _best_ms(lambda pol=pol: pol.select_local(g1, ids[pos], c1, p1,
+                                                             headline["l_loc"],
+                                                             headline["l_f"]), 2 * repeats)
+            headline[f"adaptslam_H{hh}_ms"] = round(t, 3)
+            headline[f"adaptslam_H{hh}_cpu_ms"] = round(_best_ms.cpu_ms, 3)  # type: ignore
     gaps = _bruteforce_gaps(full, ids, quick, tiny)
     upload = _upload_bench(full, ids, repeats, tiny)
     gap1 = gaps["problem1"]["adaptslam"]["max"]
@@ -231,6 +242,7 @@ def run(args: Any) -> dict[str, Any]:
                     "timing": "wall ms = best of repeats (median over snapshots); cpu ms = "
                               "process CPU time, same protocol"},
         "reuse_speedup_cpu": headline.get("reuse_speedup_cpu"),
+        "grid_headline_h": {k: v for k, v in headline.items() if k.startswith("adaptslam_H")},
         "cpu_ms_per_selection": headline.get("cpu_ms_per_selection", {}),
         "reuse_speedup": headline.get("reuse_speedup"),
         "reuse_max_abs_err": max(r["reuse_max_abs_err"] for r in grid),
@@ -394,6 +406,8 @@ def format_table(res: dict[str, Any]) -> str:
               f"{res['ms_per_selection'].get('adaptslam')} ms wall, "
               f"{res['cpu_ms_per_selection'].get('adaptslam')} ms CPU; reuse speed-up CPU "
               f"{res['reuse_speedup_cpu']}x",
+              f"AdaptSLAM with H=1 (plain greedy) vs H=5 on one snapshot: "
+              f"{res['grid_headline_h']}",
               f"machine: load avg {res['machine']['load_avg_1min_before']} → "
               f"{res['machine']['load_avg_1min_after']} (2 cores), OpenBLAS 1 thread: "
               f"{res['machine']['openblas_single_thread']}",

@@ -74,10 +74,11 @@ def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
     """Ĩ(free)⁻¹ of each child (frees (h, m+1)). Small m: one batched inverse of the freshly
     built matrices (exact, no drift); large m: Woodbury + bordering from the parent's B."""
     if frees.shape[1] <= SMALL_M:
-        Wb = W[frees[:, :, None], frees[:, None, :]]
-        M = -Wb
+        U = W.shape[0]
+        Wb = W.ravel().take((frees * U)[:, :, None] + frees[:, None, :])
+        M = np.negative(Wb, out=Wb)
         d = np.arange(frees.shape[1])
-        M[:, d, d] = Wb.sum(axis=2) + wa[frees]
+        M[:, d, d] = wa[frees] - M.sum(axis=2)
         return inv_batched(M)
     return np.stack([grow_inverse(B, a[i], float(w[i])) for i, B in enumerate(parent_Bs)])
 
@@ -121,7 +122,7 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
         if st.size == 0:
             break
         cand = cc + n_base
-        a = W[cand[:, None], beam.F[st]]
+        a = W.ravel().take((cand * U)[:, None] + beam.F[st])
         w = wa[cand]
         gains = _gains(mode, W, wa, beam, st, cand, a, w)
         n_evals += gains.size
