@@ -46,6 +46,7 @@ def register(subparsers: Any) -> None:
     pd.add_argument("name", help="V101, V102, V103, room1 or room6")
     pd.add_argument("--timeout", type=float, default=20.0, help="socket timeout, s (default 20)")
     pd.add_argument("--keep-archive", action="store_true", help="keep the archive after extraction")
+    pd.add_argument("--url", default=None, help="mirror URL serving the same archive")
     pd.set_defaults(func=_download)
 
     pr = sub.add_parser("render", help="render a stereo sequence along the real trajectory",
@@ -102,7 +103,8 @@ def _info(args: argparse.Namespace) -> int:
 def _download(args: argparse.Namespace) -> int:
     from sequences.download import download_sequence
 
-    path = download_sequence(args.name, timeout_s=args.timeout, keep_archive=args.keep_archive)
+    path = download_sequence(args.name, timeout_s=args.timeout, keep_archive=args.keep_archive,
+                             url=args.url)
     print(f"{args.name}: ready at {path}")
     return 0
 

@@ -25,7 +25,7 @@ def radtan_distort(x: np.ndarray, y: np.ndarray, D: np.ndarray) -> tuple[np.ndar
 
 
 def radtan_undistort(xd: np.ndarray, yd: np.ndarray, D: np.ndarray,
-                     iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
+                     iters: int = 12) -> tuple[np.ndarray, np.ndarray, float]:
     """Invert radtan by Newton's method → (x, y, max residual in normalised units)."""
     k1, k2, p1, p2 = D[:4]
     x, y = xd.copy(), yd.copy()
@@ -45,7 +45,7 @@ def radtan_undistort(xd: np.ndarray, yd: np.ndarray, D: np.ndarray,
     return x, y, float(np.max(np.hypot(fx - xd, fy - yd)))
 
 
-def equidistant_theta(theta_d: np.ndarray, D: np.ndarray, iters: int = 30
+def equidistant_theta(theta_d: np.ndarray, D: np.ndarray, iters: int = 12
                       ) -> tuple[np.ndarray, float]:
     """Invert Kannala-Brandt θd = θ(1 + k1θ² + k2θ⁴ + k3θ⁶ + k4θ⁸) → (θ, max residual)."""
     k1, k2, k3, k4 = D[:4]

@@ -36,6 +36,50 @@ def sha256_file(path: Path) -> str:
 
 
 @dataclass
+class RenderPlan:
+    """What a render needs, read cheaply (no scene yet): used for the cache check."""
+
+    entry: CatalogueEntry
+    seed: int
+    shared: Path
+    calib: StereoCalibration
+    groundtruth: Trajectory
+    t_ns: np.ndarray
+    room_trajectories: list[np.ndarray]
+    inputs: dict[str, str]      # shared-relative path -> sha256
+
+
+def plan_render(name: str, seed: int, shared: Path, start: int = 0,
+                frames: int | None = None) -> RenderPlan:
+    """Read ground truth, timestamps, calibration; select frames; hash every input file."""
+    entry = get_entry(name)
+    if entry.url is None:
+        raise ValueError(f"{name}: only the paper sequences can be rendered "
+                         f"({', '.join(k for k, e in CATALOGUE.items() if e.url)})")
+    gt = read_groundtruth_csv(shared / entry.groundtruth)
+    ts = read_timestamps(shared / entry.cam_timestamps)
+    covered = ts[gt.covers(ts)]
+    if start < 0 or start >= len(covered):
+        raise ValueError(f"--start {start}: {name} has {len(covered)} frames with ground truth")
+    if frames is not None and frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {frames}")
+    sel = covered[start : None if frames is None else start + frames]
+    room_seqs = [CATALOGUE[s] for s in ROOM_SEQUENCES[entry.room]]
+    trajs = [read_groundtruth_csv(shared / e.groundtruth).p for e in room_seqs]
+    calib = read_kalibr_calibration(shared, entry.family)
+    inputs = {}
+    for rel in sorted({entry.groundtruth, entry.imu, entry.cam_timestamps,
+                       *(e.groundtruth for e in room_seqs),
+                       f"datasets/calibration/{entry.family}/kalibr_imucam_chain.yaml",
+                       f"datasets/calibration/{entry.family}/kalibr_imu_chain.yaml",
+                       f"datasets/calibration/{entry.family}/orbslam3_stereo.yaml"}):
+        inputs[rel] = sha256_file(shared / rel)
+    patch_csv = f"{PATCH_SOURCE}/mav0/cam0/data.csv"
+    inputs[patch_csv] = sha256_file(shared / patch_csv)
+    return RenderPlan(entry, seed, shared, calib, gt, sel, trajs, inputs)
+
+
+@dataclass
 class Renderer:
     """Everything needed to render frame i of a sequence (picklable-free; shared via fork)."""
 
@@ -55,38 +99,19 @@ class Renderer:
     def for_sequence(cls, name: str, seed: int, shared: Path, start: int = 0,
                      frames: int | None = None) -> Renderer:
         """Build the renderer for catalogue sequence `name` (frames [start, start+frames))."""
-        entry = get_entry(name)
-        if entry.url is None:
-            raise ValueError(f"{name}: only the paper sequences can be rendered "
-                             f"({', '.join(k for k, e in CATALOGUE.items() if e.url)})")
-        gt = read_groundtruth_csv(shared / entry.groundtruth)
-        ts = read_timestamps(shared / entry.cam_timestamps)
-        covered = ts[gt.covers(ts)]
-        if start < 0 or start >= len(covered):
-            raise ValueError(f"--start {start}: {name} has {len(covered)} frames with ground truth")
-        if frames is not None and frames < 1:
-            raise ValueError(f"--frames must be >= 1, got {frames}")
-        sel = covered[start : None if frames is None else start + frames]
-        room_seqs = [CATALOGUE[s] for s in ROOM_SEQUENCES[entry.room]]
-        trajs = [read_groundtruth_csv(shared / e.groundtruth).p for e in room_seqs]
-        calib = read_kalibr_calibration(shared, entry.family)
-        inputs = {}
-        for rel in sorted({entry.groundtruth, entry.imu, entry.cam_timestamps,
-                           *(e.groundtruth for e in room_seqs),
-                           f"datasets/calibration/{entry.family}/kalibr_imucam_chain.yaml",
-                           f"datasets/calibration/{entry.family}/kalibr_imu_chain.yaml",
-                           f"datasets/calibration/{entry.family}/orbslam3_stereo.yaml"}):
-            inputs[rel] = sha256_file(shared / rel)
-        patches = load_patch_images(shared / PATCH_SOURCE)
-        inputs[PATCH_SOURCE + "/mav0/cam0 (patch images)"] = hashlib.sha256(
-            b"".join(p.tobytes() for p in patches)).hexdigest()
-        scene = build_scene(entry.room, trajs, seed, patches)
-        c = calib
+        return cls.from_plan(plan_render(name, seed, shared, start, frames))
+
+    @classmethod
+    def from_plan(cls, plan: RenderPlan) -> Renderer:
+        """Build the scene (room, boxes, atlas) and camera rays of a plan (a few seconds)."""
+        patches = load_patch_images(plan.shared / PATCH_SOURCE)
+        scene = build_scene(plan.entry.room, plan.room_trajectories, plan.seed, patches)
+        c = plan.calib
         cam0 = camera_rays(c.K0, c.D0, c.distortion_model, c.width, c.height)
         cam1 = camera_rays(c.K1, c.D1, c.distortion_model, c.width, c.height)
-        T_W_B = gt.poses(sel)
-        return cls(entry, seed, calib, scene, cam0, cam1, sel, T_W_B @ c.T_B_C0,
-                   T_W_B @ c.T_B_C1, gt, inputs)
+        T_W_B = plan.groundtruth.poses(plan.t_ns)
+        return cls(plan.entry, plan.seed, c, scene, cam0, cam1, plan.t_ns, T_W_B @ c.T_B_C0,
+                   T_W_B @ c.T_B_C1, plan.groundtruth, plan.inputs)
 
     def __len__(self) -> int:
         return len(self.t_ns)

@@ -24,7 +24,7 @@ from adaptslam.paths import atomic_write_text, shared_root
 from sequences.asl import RENDER_MANIFEST
 from sequences.calibration import camera_sensor_yaml, imu_sensor_yaml
 from sequences.loader import render_dir
-from sequences.render.renderer import RENDERER_VERSION, Renderer
+from sequences.render.renderer import RENDERER_VERSION, Renderer, RenderPlan, plan_render
 
 PNG_PARAMS = None     # set lazily (needs cv2)
 SPAN_MARGIN_NS = 100_000_000
@@ -108,19 +108,24 @@ def _write_static(r: Renderer, tmp: Path, shared: Path) -> dict[str, int]:
     return {"imu_rows": n_imu, "groundtruth_rows": n_gt}
 
 
-def _manifest(r: Renderer, start: int, frames: int | None) -> dict[str, Any]:
-    s = r.scene
-    inputs_key = json.dumps({
-        "renderer_version": RENDERER_VERSION, "source": _source_hash(), "name": r.entry.name,
-        "seed": r.seed, "start": start, "frames": frames, "inputs": r.inputs,
-        "t_ns": hashlib.sha256(r.t_ns.tobytes()).hexdigest(),
+def _inputs_hash(plan: RenderPlan, start: int, frames: int | None) -> str:
+    """Hash of everything that determines the output bytes (inputs, code, seed, frames)."""
+    key = json.dumps({
+        "renderer_version": RENDERER_VERSION, "source": _source_hash(), "name": plan.entry.name,
+        "seed": plan.seed, "start": start, "frames": frames, "inputs": plan.inputs,
+        "t_ns": hashlib.sha256(plan.t_ns.tobytes()).hexdigest(),
     }, sort_keys=True)
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def _manifest(r: Renderer, start: int, frames: int | None, inputs_hash: str) -> dict[str, Any]:
+    s = r.scene
     return {
         "sequence": r.entry.name, "title": r.entry.title, "family": r.entry.family,
         "kind": "render", "seed": r.seed, "start": start, "frames": len(r),
         "t0_ns": int(r.t_ns[0]), "t1_ns": int(r.t_ns[-1]),
         "renderer_version": RENDERER_VERSION,
-        "inputs_hash": hashlib.sha256(inputs_key.encode()).hexdigest(), "inputs": r.inputs,
+        "inputs_hash": inputs_hash, "inputs": r.inputs,
         "room": r.entry.room, "room_lo_m": s.room_lo.tolist(), "room_hi_m": s.room_hi.tolist(),
         "boxes_m": [[lo.tolist(), hi.tolist()] for lo, hi in zip(s.box_lo, s.box_hi, strict=True)],
         "camera_model": "rendered through the real distortion model (per-pixel inverse rays)",
@@ -139,20 +144,23 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
     # OpenCV's thread pool does not survive fork(): keep cv2 single-threaded in this process
     # (each worker process is one core's worth of rendering anyway).
     cv2.setNumThreads(1)
-    r = Renderer.for_sequence(name, seed, shared, start=start, frames=frames)
+    plan = plan_render(name, seed, shared, start=start, frames=frames)
     out = Path(out) if out is not None else render_dir(
-        r.entry.name, seed, None if frames is None else frames, start)
-    manifest = _manifest(r, start, frames)
+        plan.entry.name, seed, None if frames is None else frames, start)
+    inputs_hash = _inputs_hash(plan, start, frames)
     old = out / RENDER_MANIFEST
     if not force and old.is_file():
         try:
             prev = json.loads(old.read_text())
         except (OSError, json.JSONDecodeError):
             prev = {}
-        if prev.get("inputs_hash") == manifest["inputs_hash"]:
-            return {"cached": True, "out": str(out), "frames": len(r),
-                    "line": f"{r.entry.name}: cached render with identical inputs at {out} "
-                            f"({len(r)} frames); use --force to re-render"}
+        if prev.get("inputs_hash") == inputs_hash:
+            n = len(plan.t_ns)
+            return {"cached": True, "out": str(out), "frames": n,
+                    "line": f"{plan.entry.name}: cached render with identical inputs at {out} "
+                            f"({n} frames); use --force to re-render"}
+    r = Renderer.from_plan(plan)
+    manifest = _manifest(r, start, frames, inputs_hash)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
