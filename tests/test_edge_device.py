@@ -37,3 +37,38 @@ def test_device_loop_with_inproc_edge(tmp_path) -> None:
     assert set(up.edge_poses) == set(up.acked)                 # merged back (K_g,user)
     assert summary["edge_link"]["uploader"]["sent_msgs"] >= 1
     assert (tmp_path / "trajectory.txt").exists()
+
+
+def test_device_cli_with_zenoh_edge(tmp_path) -> None:
+    """`adaptslam run --edge zenoh` against a running `adaptslam edge` (real processes)."""
+    import json
+    import subprocess
+    import sys
+
+    from edge_helpers import ROOT, edge_stats, free_port, start_edge
+
+    from wire.session import open_session
+
+    port = free_port()
+    edge = start_edge(port, tmp_path / "edge.sqlite")
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "adaptslam.cli", "run", "--sequence", "euroc-micro",
+             "--edge", "zenoh", "--max-frames", "10", "--inline-mapping", "--json",
+             "--out", str(tmp_path / "run"),
+             "--set", f"zenoh.data_connect=[tcp/127.0.0.1:{port}]",
+             "--set", "upload.budget=estimated"],
+            capture_output=True, text=True, cwd=ROOT, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        summary = json.loads(out.stdout)
+        up = summary["edge_link"]
+        assert up["sent_msgs"] >= 1 and up["uploaded"] >= 1
+        s = open_session([], [f"tcp/127.0.0.1:{port}"])
+        try:
+            st = edge_stats(s)
+        finally:
+            s.close()
+        assert st["devices"]["dev0"]["n_kf"] == up["uploaded"] and st["rejected"] == 0
+    finally:
+        edge.terminate()
+        edge.wait(10)
