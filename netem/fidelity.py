@@ -9,7 +9,8 @@ Three namespaces (sender — router — receiver, `netem.nsutil`), the real rout
    vs share × the trace's bytes of that interval; utilisation = Σ delivered / Σ trace bytes
    over the measured intervals (first `WARMUP_S` excluded: slow start);
 3. router CPU (router + delay-stage processes) in the trace's peak interval, from a short run
-   started just before it;
+   started just before it; plus the machine-wide softirq CPU in that interval (kernel
+   forwarding/shaping is softirq work not charged to the router; other load adds noise);
 4. (--zenoh) Zenoh BLOCK publishing of `msg_bytes` messages (shm off): received message rate
    vs the rate the trace implies (trace bytes × TCP payload share 1448/1514 / message size),
    lost = published − received, order, and app bytes / egress bytes (proof the data crossed
@@ -187,10 +188,12 @@ def measure_cpu_peak(topo: Topology, trace_name: str, share: float, delay_ms: fl
     peak = int(np.argmax(tr.bps))
     offset = max(0.0, float(tr.starts_s[peak]) - WARMUP_S - 1.0)
     res = measure_tcp(topo, trace_name, share, delay_ms, 4.0, offset, workdir, with_delay=False)
-    cores = [r["cpu_cores"] for r in res["records"] if r["interval"] is not None
-             and abs(r["trace_t_start"] + offset - tr.starts_s[peak]) < 0.01]
+    at_peak = [r for r in res["records"] if r["interval"] is not None
+               and abs(r["trace_t_start"] + offset - tr.starts_s[peak]) < 0.01]
     return {"peak_interval": peak, "peak_mbps": float(tr.bps[peak] * share / 1e6),
-            "router_cpu_cores": cores[0] if cores else None}
+            "router_cpu_cores": at_peak[0]["cpu_cores"] if at_peak else None,
+            "softirq_cores_machine_at_peak": at_peak[0].get("softirq_cores_machine")
+            if at_peak else None}
 
 
 def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float,

@@ -77,6 +77,15 @@ class _Dir:
     change: RateChange | None = None
 
 
+def _softirq_s() -> float:
+    """Machine-wide softirq CPU seconds (/proc/stat; includes other processes' traffic)."""
+    try:
+        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(f[7]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def _cpu_s(pid: int | None = None) -> float:
     """user+system CPU seconds of this process (all threads) or of `pid`."""
     if pid is None:
@@ -111,6 +120,7 @@ class Router:
         self.faults = 0
         self.tc_errors = 0
         self.records = 0
+        self._sirq_prev = _softirq_s()
 
     # ------------------------------------------------------------------ setup
     def start(self) -> None:
@@ -320,9 +330,10 @@ class Router:
             time.sleep(0.002)   # let tc apply the new leaf before the held packets arrive
             for d in releases:
                 self._stage_ctl(f"release {d.queue_num}")
-        cpu_now = self._cpu_total()
+        cpu_now, sirq_now = self._cpu_total(), _softirq_s()
+        sirq, self._sirq_prev = sirq_now - self._sirq_prev, sirq_now
         for (d, ch), c in zip(changes, samples, strict=True):
-            self._record(d, c, cpu_now - cpu_prev, time.monotonic() - cpu_t_prev)
+            self._record(d, c, cpu_now - cpu_prev, time.monotonic() - cpu_t_prev, sirq)
             d.change, d.last = ch, c
             self._emit("capacity", {"direction": d.name, "bps": ch.applied_bps,
                                     "trace_bps": ch.trace_bps, "share": self.s.share,
@@ -360,7 +371,8 @@ class Router:
             self.batch = tc.TcBatch()
             self.batch.send(*lines)
 
-    def _record(self, d: _Dir, c: tc.Counters | None, cpu_s: float, wall_s: float) -> None:
+    def _record(self, d: _Dir, c: tc.Counters | None, cpu_s: float, wall_s: float,
+                softirq_s: float = 0.0) -> None:
         prev, ch = d.last, d.change
         if ch is None or prev is None or c is None:
             return
@@ -376,7 +388,8 @@ class Router:
             "bytes": c.tx_bytes - prev.tx_bytes, "packets": c.tx_packets - prev.tx_packets,
             "dropped_packets": max(0, drops - d.last_drops),
             "backlog_bytes": st["backlog"] if st else None,
-            "cpu_cores": cpu_s / wall_s if wall_s > 0 else 0.0,
+            "cpu_cores": cpu_s / wall_s if wall_s > 0 else 0.0,   # router + delay stage
+            "softirq_cores_machine": softirq_s / wall_s if wall_s > 0 else 0.0,
         }
         d.last_drops = drops
         self.records += 1
