@@ -55,15 +55,17 @@ def test_render_is_deterministic_cached_and_readable(v102: Renderer, tmp_path: P
     assert again["cached"]
     # another seed gives another scene (box layout and, from the same generator, textures)
     s = v102.scene
-    trajs = [np.asarray(s.room_lo) + 1.0]
-    lo1, _ = place_boxes("vicon_room1", s.room_lo, s.room_hi, np.concatenate(trajs),
+    lo1, _ = place_boxes("vicon_room1", s.room_lo, s.room_hi, (s.room_lo + 1.0)[None],
                          np.random.default_rng([1, 0x5EED]))
     assert not np.allclose(lo1[: len(s.box_lo)], s.box_lo[: len(lo1)])
 
 
-def test_failed_render_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failed_render_leaves_nothing(v102: Renderer, tmp_path: Path,
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
     calls = {"n": 0}
     real = Renderer.render
+    # reuse the already built V102 scene (saves a scene build); fail on the second frame
+    monkeypatch.setattr(Renderer, "from_plan", classmethod(lambda cls, plan: v102))
 
     def fail_second(self: Renderer, i: int, with_geometry: bool = False):
         calls["n"] += 1
@@ -72,9 +74,10 @@ def test_failed_render_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monkey
         return real(self, i, with_geometry)
 
     monkeypatch.setattr(Renderer, "render", fail_second)
-    out = tmp_path / "renders" / "V101-x"
+    out = tmp_path / "renders" / "V102-x"
     with pytest.raises(RuntimeError, match="injected"):
-        render_sequence("V101", frames=3, seed=0, out=out, workers=1, progress=False)
+        render_sequence("V102", frames=3, start=START, seed=0, out=out, workers=1,
+                        progress=False)
     assert not out.exists() and list((tmp_path / "renders").iterdir()) == []
 
 
