@@ -10,9 +10,12 @@ RUN_HELP = """Run the router in the current network namespace / container, betwe
 interfaces (it never creates namespaces). Uplink (device → edge) is shaped on --edge-if
 egress with the --up trace, downlink on --dev-if egress with --down. Capacity applied =
 trace × --link-scale; --time-scale s stretches the trace by 1/s and multiplies capacity by s
-(DESIGN §5). Zero-capacity intervals are outages: the HTB class drops to 1 kbit/s, the
-droptail queue holds what fits and drops the rest. Delay/loss: kernel netem if the kernel
-has it, else a user-space NFQUEUE stage (printed at start-up). Stop with Ctrl-C/SIGTERM."""
+(DESIGN §5). Zero-capacity intervals are outages: nothing is delivered; the shaper's queue
+is emptied and, on the NFQUEUE path, the delay stage holds arrivals in order up to the queue
+limit (drops beyond it) and releases them when capacity returns (kernel-netem path: arrivals
+are dropped). Delay/loss: kernel netem if the kernel has it, else a user-space NFQUEUE stage
+plus iptables random loss (printed at start-up). Per-interval records: --interval-log and
+Zenoh telemetry (--mgmt-listen/--mgmt-connect). Stop with Ctrl-C/SIGTERM."""
 
 
 def _add_link_args(p: argparse.ArgumentParser) -> None:

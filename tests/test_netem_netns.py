@@ -100,6 +100,18 @@ def test_order_preserved_through_delay_stage(topo: Topology, tmp_path: Path) -> 
     assert res["received"] == 3000 and res["in_order"]
 
 
+def test_random_loss(topo: Topology, tmp_path: Path) -> None:
+    sink = _spawn(py_cmd(topo.receiver, "netem.probes", "udp-sink", "--port", "5301"))
+    r = router(topo, csv_trace(tmp_path, [(0, 30.0)]), tmp_path / "il.jsonl",
+               "--delay-ms", "2", "--loss", "0.3")
+    probe(topo.sender, "udp-flood", "--dst", RECEIVER_IP, "--port", "5301", "--count", "1500",
+          "--pps", "3000", "--size", "500")
+    time.sleep(0.2)
+    res = _finish(sink)
+    _finish(r)
+    assert 0.62 * 1500 <= res["received"] <= 0.78 * 1500 and res["in_order"]
+
+
 def test_garbage_trace_rejected_at_load(topo: Topology, tmp_path: Path) -> None:
     bad = tmp_path / "bad.log"
     bad.write_text("1453112088291 710 51.04 3.72 994124 710\n1453112089290 1709 51.04 x 33 999\n")
