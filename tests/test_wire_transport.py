@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from traces import Trace
 from wire import keys
@@ -108,3 +110,27 @@ def test_zenoh_endpoint_and_telemetry_on_loopback() -> None:
     finally:
         b.close()
         a.close()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.1, 5.0), st.sampled_from([0.0, 0.2, 1.0, 3.0])),
+                min_size=1, max_size=8),
+       st.lists(st.integers(1, 200_000), min_size=1, max_size=12),
+       st.floats(0.05, 1.0))
+def test_link_delivers_fifo_at_the_trace_rate(segs, sizes, share) -> None:
+    durations = [d for d, _ in segs] + [1000.0]
+    tr = Trace(np.array(durations), np.array([m * 1e6 for _, m in segs] + [1e6]))
+    link = InProcLink(tr, tr, share=share, delay_s=0.01, max_queue_bytes=1 << 30)
+    got: list[tuple[float, int]] = []
+    link.edge.subscribe("k", lambda k, d: got.append((link.now, len(d))))
+    for s in sizes:
+        assert link.device.send("k", b"x" * s)
+    link.advance(1e5)
+    assert [n for _, n in got] == sizes                         # all delivered, in order
+    t_prev, total = 0.0, 0
+    for t, n in got:
+        assert t >= t_prev
+        total += n
+        # by the finish time of a message, the link carried exactly the bytes sent so far
+        assert tr.bytes_between(0.0, t - 0.01) * share == pytest.approx(total, rel=1e-6)
+        t_prev = t
