@@ -75,7 +75,7 @@ services:
       - >-
         exec adaptslam netem run --up ${ADAPTSLAM_TRACE:-foot1} --down ${ADAPTSLAM_TRACE:-foot1}
         --dev-if $$ADAPTSLAM_IF_DEVICE_NET --edge-if $$ADAPTSLAM_IF_EDGE_NET
-        --link-scale ${ADAPTSLAM_LINK_SCALE:-1} --time-scale ${ADAPTSLAM_TIME_SCALE:-1}
+        --link-scale ${ADAPTSLAM_LINK_SCALE:-0.01} --time-scale ${ADAPTSLAM_TIME_SCALE:-1}
         --delay-ms ${ADAPTSLAM_DELAY_MS:-20}
         --interval-log /results/${ADAPTSLAM_RUN_ID:-run}/netem-intervals.jsonl
         --mgmt-listen tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.2:7448
@@ -136,14 +136,21 @@ services:
       - ${ADAPTSLAM_MODE:-stereo}
       - --edge
       - zenoh
-      - --connect
-      - tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.2.10:7447
-      - --mgmt-connect
-      - tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.30:7448
-      - --mgmt-connect
-      - tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.2:7448
+      - --realtime
+      - --time-scale
+      - ${ADAPTSLAM_TIME_SCALE:-1}
       - --out
       - /results/${ADAPTSLAM_RUN_ID:-run}/device
+      - --set
+      - zenoh.data_connect=[tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.2.10:7447]
+      - --set
+      - zenoh.mgmt_connect=[tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.30:7448,tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.2:7448]
+      - --set
+      - link.share=${ADAPTSLAM_LINK_SCALE:-0.01}
+      - --set
+      - link.up_trace=${ADAPTSLAM_TRACE:-foot1}
+      - --set
+      - link.down_trace=${ADAPTSLAM_TRACE:-foot1}
     depends_on:
       edge: {condition: service_healthy}
       evaluation: {condition: service_healthy}

@@ -4,8 +4,9 @@ Used by docker/compose.probe.yaml (mounted at /probe) to prove the routing and s
 without the SLAM programs:
   python /probe/path_probe.py recv --listen tcp/EDGE_IP:7447 --count N --out FILE
   python /probe/path_probe.py send --connect tcp/EDGE_IP:7447 --count N --size BYTES --out FILE
-Each side writes a JSON summary (messages, payload bytes, wall time, interface counters of
-the interface holding the route to the peer) atomically to --out.
+The receiver stays up until SIGTERM (like the edge). Each side writes a JSON summary
+(messages, payload bytes, wall time, interface counters of the interface holding the route to
+the peer) atomically to --out.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import threading
 import time
@@ -61,13 +63,16 @@ def recv(args: argparse.Namespace) -> int:
         if got["n"] >= args.count:
             done.set()
 
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     sub = s.declare_subscriber(KEY, on_sample)
     ok = done.wait(args.timeout)
-    sub.undeclare()
-    s.close()
     _write(args.out, {"role": "recv", "complete": ok, "messages": got["n"],
                       "payload_bytes": got["bytes"], "first_wall_s": got["first"],
                       "last_wall_s": got["last"]})
+    stop.wait()            # a server: stay up until stopped, like the edge
+    sub.undeclare()
+    s.close()
     return 0 if ok else 1
 
 
