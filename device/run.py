@@ -162,7 +162,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                 else:
                     imu.attach_keyframe(kf, prev_kf)
             prev_kf = kf
-            if (imu is not None and not mapper.inertial and len(mp.keyframes) >= 3
+            if (imu is not None and not mapper.inertial and len(mp.keyframes) >= 5
                     and (kf.t_ns - min(k.t_ns for k in mp.keyframes.values())) * 1e-9
                     >= run.vi_init_s):
                 with mp.lock:

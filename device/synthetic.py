@@ -100,14 +100,14 @@ class _Gt:
 
 
 class SyntheticSequence:
-    """See module doc. Room [−3, 3]×[−2.5, 2.5]×[0, 3] m; camera fx = 436 px, b = 0.11 m."""
+    """See module doc. Room [−3, 3]×[−2.5, 2.5]×[0, 3] m; fx = 436·width/752 px, b = 0.11 m."""
 
     def __init__(self, n_frames: int = 60, seed: int = 0, speed: float = 1.0,
                  width: int = 752, height: int = 480, imu_noise: bool = True,
                  rate_hz: float = 20.0) -> None:
         self.name, self.kind = f"synthetic-{seed}", "synthetic"
         self.width, self.height = width, height
-        self.fx = self.fy = 436.0
+        self.fx = self.fy = 436.0 * width / 752.0
         self.cx, self.cy, self.baseline = (width - 1) / 2, (height - 1) / 2, 0.11
         self.tex = noise_texture(1024, seed)
         self.room = (np.array([-3.0, -2.5, 0.0]), np.array([3.0, 2.5, 3.0]))

@@ -10,12 +10,13 @@ clipped to [t0, t1]. A gap between consecutive samples longer than `max_gap_s` r
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from slam.camera import so3_exp
+from slam.camera import so3_exp, so3_log
 
 GRAVITY = 9.81
 
@@ -132,9 +133,10 @@ def rotation_aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def initialise_imu(t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray, t0_ns: int,
-                   window_s: float = 1.0, static_acc_std: float = 0.25) -> ImuInit:
+                   window_s: float = 1.0, static_acc_std: float = 1.5) -> ImuInit:
     """Gravity direction from the accelerometer mean over [t0, t0+window]; if the platform is
-    at rest (acc std below `static_acc_std` m/s²) the gyro mean is the gyro bias."""
+    at rest (acc std below `static_acc_std` m/s²; the EuRoC MAV vibrates at ~1.1 m/s²
+    with its rotors on while standing) the gyro mean is the gyro bias."""
     sel = (t_ns >= t0_ns) & (t_ns <= t0_ns + int(window_s * 1e9))
     n = int(sel.sum())
     if n < 10:
@@ -186,12 +188,42 @@ class ImuFrontend:
             return None
         return self.R_B_C.T @ R_b0_b1.T @ self.R_B_C
 
+    def estimate_gyro_bias(self, kfs: list, iterations: int = 3) -> np.ndarray:
+        """Gyro bias (rad/s) making the integrated gyro rotations between consecutive
+        keyframes match the visual ones (Gauss–Newton, numeric Jacobian)."""
+        T_C_B = np.linalg.inv(self.T_B_C)
+        pairs = [(a, b) for a, b in itertools.pairwise(kfs)
+                 if b.prev_kf_id == a.id and b.preint is not None]
+        bg = self.bias[3:].copy()
+        if not pairs:
+            return bg
+        R_vis = [((a.T_w_c @ T_C_B)[:3, :3]).T @ (b.T_w_c @ T_C_B)[:3, :3] for a, b in pairs]
+
+        def resid(bias: np.ndarray) -> np.ndarray:
+            out = []
+            for (a, b), Rv in zip(pairs, R_vis, strict=True):
+                Rg = gyro_rotation(self.t_ns, self.gyro, a.t_ns, b.t_ns, bias,
+                                   self.max_gap_s)
+                out.append(so3_log(Rg.T @ Rv))
+            return np.concatenate(out)
+
+        h = 1e-4
+        for _ in range(iterations):
+            r0 = resid(bg)
+            J = np.stack([(resid(bg + h * e) - r0) / h for e in np.eye(3)], axis=1)
+            step, *_ = np.linalg.lstsq(J, -r0, rcond=None)
+            bg = bg + step
+            if np.linalg.norm(step) < 1e-6:
+                break
+        return bg
+
     def initialise_velocities(self, kfs: list) -> np.ndarray:
         """Visual-inertial initialisation on the keyframes so far (time order, with
-        preintegrations): gravity direction in the visual world by linear least squares on
-        consecutive keyframe triples (velocities eliminated: p_k − p_j − R_j·Δp_jk −
-        dt2·[(p_j − p_i − R_i·Δp_ij)/dt1 + R_i·Δv_ij] = g·(dt2² + dt1·dt2)/2), then
-        velocities by finite differences and biases from the IMU init.
+        preintegrations): gyro bias from visual vs gyro rotations (then every keyframe's
+        preintegration is redone with it), gravity direction in the visual world by linear
+        least squares on consecutive keyframe triples (velocities eliminated: p_k − p_j −
+        R_j·Δp_jk − dt2·[(p_j − p_i − R_i·Δp_ij)/dt1 + R_i·Δv_ij] = g·(dt2² + dt1·dt2)/2),
+        velocities by finite differences, accelerometer bias 0 (the BA refines it).
         Returns T_corr (4x4, rotation about the origin) that re-aligns the world with gravity;
         the caller applies it to the map (poses, points) and the tracker. Keyframes' velocity
         and bias are set (in the corrected world)."""
@@ -199,6 +231,13 @@ class ImuFrontend:
         T_corr = np.eye(4)
         if len(kfs) < 2:
             return T_corr
+        self.bias = np.r_[self.bias[:3], self.estimate_gyro_bias(kfs)]
+        by_id = {k.id: k for k in kfs}
+        for k in kfs:
+            if k.preint is not None and k.prev_kf_id in by_id:
+                k.preint = preintegrate(self.params, self.t_ns, self.gyro, self.acc,
+                                        by_id[k.prev_kf_id].t_ns, k.t_ns, self.bias,
+                                        self.max_gap_s)
         Tb = [k.T_w_c @ T_C_B for k in kfs]
         A, y = [], []
         for a in range(len(kfs) - 2):

@@ -110,16 +110,16 @@ def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int
         graph.add(gtsam.NonlinearEqualityPose3(X(k), values.atPose3(X(k))))
     for p, P in zip(pids.tolist(), P_w, strict=True):
         values.insert(L(p), P)
-    factor_obs: list[tuple[int, int, bool]] = []
+    factor_obs: list[tuple[int, int, bool, int]] = []     # kf, point, stereo, factor index
     for k, p, u, v, ur, lv in obs:
         if np.isfinite(ur):
+            factor_obs.append((k, p, True, graph.size()))
             graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(u, ur, v), noise_s[lv],
                                                   X(k), L(p), K, False, False, body_P_cam))
-            factor_obs.append((k, p, True))
         else:
+            factor_obs.append((k, p, False, graph.size()))
             graph.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u, v]), noise_m[lv], X(k),
                                                            L(p), Km, False, False, body_P_cam))
-            factor_obs.append((k, p, False))
     n_vis = graph.size()
     if inertial:
         res.n_imu_factors = _add_inertial(graph, values, local_ids, fixed_ids, imu, poses)
@@ -142,7 +142,7 @@ def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int
     t2 = time.perf_counter()
     # outliers: whitened χ² of the un-robustified error
     bad: list[tuple[int, int]] = []
-    for i, (k, p, st) in enumerate(factor_obs):
+    for k, p, st, i in factor_obs:
         f = graph.at(i)
         e2 = 2.0 * f.error(result)   # robust error ≈ χ²/2 for inliers (Huber is quadratic)
         if e2 > (CHI2_STEREO if st else CHI2_MONO):

@@ -1,0 +1,47 @@
+"""Tracking quality: real euroc-micro (ATE vs ground truth) and a moving synthetic scene."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adaptslam.config import load_config
+from device.run import run_device
+from device.synthetic import SyntheticSequence
+
+
+def _tum(path: Path) -> np.ndarray:
+    return np.loadtxt(path, ndmin=2)
+
+
+def test_euroc_micro_stereo_tracking_bounded_ate(tmp_path: Path) -> None:
+    from sequences import load_sequence
+
+    seq = load_sequence("euroc-micro")
+    cfg = load_config(None, ["run.sequence=euroc-micro", "run.max_frames=50",
+                             "run.local_mapping_thread=false"])
+    s = run_device(cfg, tmp_path, sequence=seq)
+    assert s["tracked"] >= 0.95 * s["frames"]
+    assert s["ate"]["rmse_m"] <= 0.05
+    traj = _tum(tmp_path / "trajectory.txt")
+    assert len(traj) == s["tracked"]
+    # cross-check with the project's evo-checked ATE when it is installed
+    ate = pytest.importorskip("evaluation.ate")
+    e = ate.ate_rmse(seq.groundtruth, tmp_path / "trajectory.txt", align="se3")
+    assert e["rmse_m"] <= 0.05
+    assert abs(e["rmse_m"] - s["ate"]["rmse_m"]) < 0.01
+
+
+def test_moving_synthetic_scene_tracks_with_keyframes_and_local_ba(tmp_path: Path) -> None:
+    seq = SyntheticSequence(40, seed=5, speed=3.0, width=376, height=240)
+    cfg = load_config(None, ["run.local_mapping_thread=false", "run.n_features=600"])
+    s = run_device(cfg, tmp_path, sequence=seq)
+    assert s["tracked"] == s["frames"] == 40
+    assert s["keyframes"] >= 3
+    assert s["local_mapping"]["processed"] == s["keyframes"]
+    assert s["local_mapping"]["errors"] == 0
+    assert s["ate"]["rmse_m"] < 0.05
+    gt_len = np.linalg.norm(np.diff(seq.groundtruth.p, axis=0), axis=1).sum()
+    assert gt_len > 0.5                       # it really moved
