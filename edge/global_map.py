@@ -46,6 +46,7 @@ class DeviceMap:
         self.graph = GlobalPoseGraph()
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
+        self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self.version = 0
         self.changed_in: dict[int, int] = {}
         self.published: dict[int, np.ndarray] = {}
@@ -68,6 +69,13 @@ class DeviceMap:
     def insert(self, kf: KeyframeUpload, detect: bool = True) -> list[LoopCandidate]:
         """Add a (new) keyframe; returns verified loops found for it (already added)."""
         covis = {int(a): int(w) for a, w in kf.covis.tolist()}
+        # keyframes may arrive out of temporal order: links that earlier arrivals declared to
+        # this (then absent) keyframe are added now
+        for other, w in self._wanted.pop(kf.kf_id, {}).items():
+            covis[other] = max(covis.get(other, 0), w)
+        for other, w in covis.items():
+            if other not in self.kfs and other != kf.kf_id:
+                self._wanted.setdefault(other, {})[kf.kf_id] = w
         self.kfs[kf.kf_id] = kf
         self.graph.add_keyframe(kf.kf_id, kf.T_w_c, covis)
         found: list[LoopCandidate] = []

@@ -50,3 +50,17 @@ def test_no_loop_without_revisit() -> None:
     msgs = upload_messages()[:8]       # 8 consecutive keyframes: all within the min gap
     m = DeviceMap("dev0")
     assert not any(m.insert(x) for x in msgs)
+
+
+def test_out_of_order_arrival_keeps_covisibility_links() -> None:
+    msgs = upload_messages()[:6]
+    in_order, shuffled = DeviceMap("dev0"), DeviceMap("dev0")
+    for x in msgs:
+        in_order.insert(x, detect=False)
+    for i in (0, 2, 4, 1, 3, 5):
+        shuffled.insert(msgs[i], detect=False)
+    in_order.optimise()
+    shuffled.optimise()
+    assert shuffled.graph.n_factors >= in_order.graph.n_factors
+    for k, T in in_order.graph.poses().items():     # same device poses → same map
+        assert np.allclose(shuffled.graph.poses()[k], T, atol=1e-6)
