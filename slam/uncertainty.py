@@ -210,17 +210,23 @@ class PoseGraph:
         L[np.diag_indices_from(L)] = diag
         return L
 
-    def component(self, seeds: Iterable[int], within: Iterable[int]) -> set[int]:
-        """Nodes of `within` ∪ seeds reachable from `seeds` using only nodes in that set."""
+    def component(self, seeds: Iterable[int], within: Iterable[int],
+                  max_hops: int | None = None) -> set[int]:
+        """Nodes of `within` ∪ seeds reachable from `seeds` using only nodes in that set
+        (at most `max_hops` edges away when given)."""
         allowed = set(within) | set(seeds)
         seen = set(seeds)
-        stack = list(seen)
-        while stack:
-            x = stack.pop()
-            for nb in self._adj[x]:
-                if nb in allowed and nb not in seen:
-                    seen.add(nb)
-                    stack.append(nb)
+        frontier = list(seen)
+        hops = 0
+        while frontier and (max_hops is None or hops < max_hops):
+            nxt = []
+            for x in frontier:
+                for nb in self._adj[x]:
+                    if nb in allowed and nb not in seen:
+                        seen.add(nb)
+                        nxt.append(nb)
+            frontier = nxt
+            hops += 1
         return seen
 
     # ---- internals ------------------------------------------------------------------------

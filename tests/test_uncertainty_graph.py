@@ -76,6 +76,15 @@ def test_adding_an_edge_never_increases_unc(spec: tuple[int, int], w: int) -> No
     assert uncertainty(g, free, anchors) <= before + 1e-12
 
 
+def test_component_with_hop_limit() -> None:
+    g = PoseGraph()
+    for i in range(6):
+        g.add_keyframe(i, imu_to_previous=True)      # chain 0-1-2-3-4-5
+    assert g.component([0], range(6)) == set(range(6))
+    assert g.component([0], range(6), max_hops=2) == {0, 1, 2}
+    assert g.component([0], [1, 3, 4]) == {0, 1}    # 2 not allowed: 3, 4 unreachable
+
+
 def test_disconnected_node_is_named() -> None:
     g = PoseGraph()
     for i in range(4):

@@ -28,7 +28,6 @@ from slam.selection.base import (
     LocalSelection,
     covisible_fixed,
     finish_local,
-    local_component,
     validate_local,
     validate_upload,
 )
@@ -52,7 +51,11 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = local_component(graph, new_kf, cands)
+        # Problem 3's greedy only adds keyframes adjacent to K_loc ∪ {k}: whatever it can pick
+        # is within l_loc hops of k, so the universe is cut there (exact, keeps W small when
+        # the candidate set is the whole run)
+        reach = graph.component([new_kf], cands, max_hops=l_loc)
+        comp = [c for c in cands if c in reach]
         W = graph.weight_matrix(comp)
         wa = graph.weight_to_set(comp, [new_kf])
         res = grow(W, wa, 0, max_add=l_loc, H=self.H, l_thr=self.l_thr, mode=self.reuse)

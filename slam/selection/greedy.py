@@ -142,7 +142,9 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
             g_ex = gains if mode != "approx" else _gains("exact", W, wa, beam, st, cand, a, w)
             i = int(np.argmax(g_ex))
             best_single = (float(beam.lds[0] + g_ex[i]), int(cand[i]))
-        order = np.argsort(-key, kind="stable")
+        # ties (symmetric graphs) must not be broken by rounding noise: rank on keys rounded
+        # to 1e-9, equal keys keep the (state, candidate) order — identical for every mode
+        order = np.argsort(-np.round(key, 9), kind="stable")
         picked: list[int] = []
         seen: set[frozenset[int]] = set()
         for i in order[: h * 8].tolist() if h == 1 else order.tolist():
@@ -163,10 +165,13 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
             done = np.setdiff1d(np.arange(len(beam.chosen)), par)
             finished += [(float(beam.lds[j]), beam.chosen[j]) for j in done.tolist()]
         frees = np.column_stack([beam.F[par], cand[pk]])
+        last = max_add is not None and n_chosen + 1 >= max_add   # children are final
         masks = beam.masks[par] | Wc[cand[pk]]
         masks[np.arange(pk.size), cc[pk]] = False
         masks[np.arange(pk.size)[:, None], frees[:, n_base:] - n_base] = False
-        beam = _Beam(F=frees, Bs=_child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk]),
+        Bs = (np.zeros((pk.size, 0, 0)) if last
+              else _child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk]))
+        beam = _Beam(F=frees, Bs=Bs,
                      lds=beam.lds[par] + g,
                      costs=beam.costs[par] + (cost_c[cc[pk]] if budgeted else 0.0),
                      masks=masks,
