@@ -145,12 +145,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    """`adaptslam bench edge [--quick] [--json]`: run() with the defaults (2 laps if quick)."""
+    ns = argparse.Namespace(features=1000, laps=2 if getattr(args, "quick", False) else 4,
+                            share=0.02, kf_period=0.1)
+    res = run(ns)
+    if not getattr(args, "json", False):
+        kb, lo = res["kf_bytes_with_imu"], res["link_oracle"]
+        print(f"keyframe message (1000 features, with IMU): median {kb['median']:.0f} B, "
+              f"max {kb['max']:.0f} B (target ≤ 40960: "
+              f"{'met' if res['kf_size_ok'] else 'NOT met'})")
+        print(f"encode {res['encode_ms']:.2f} ms, decode {res['decode_ms']:.2f} ms per message")
+        print(f"link use, oracle budget binding: {lo['link_use_binding']:.3f} (target ≥ 0.9); "
+              f"estimated: {res['link_estimated']['link_use_binding']:.3f}")
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
     p = argparse.ArgumentParser(prog="python -m experiments.edge_bench", description=__doc__)
     p.add_argument("--features", type=int, default=1000)
     p.add_argument("--laps", type=int, default=4, help="replays of the micro keyframes")
-    p.add_argument("--share", type=float, default=0.003, help="SLAM share of foot1")
+    p.add_argument("--share", type=float, default=0.02, help="SLAM share of foot1")
     p.add_argument("--kf-period", type=float, default=0.1, help="seconds between keyframes")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
