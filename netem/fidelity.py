@@ -30,12 +30,20 @@ from typing import Any
 
 import numpy as np
 
-from netem.nsutil import RECEIVER_IP, Topology, cleanup_stale, netns_available, py_cmd
+from netem.nsutil import RECEIVER_IP, Topology, cleanup_stale, netns_available
+from netem.nsutil import py_cmd as _py_cmd
 from traces import Trace
 
 WARMUP_S = 2.0
 TCP_PAYLOAD_SHARE = 1448 / 1514   # MSS (MTU 1500, timestamps) / Ethernet frame
 ZENOH_MSG_OVERHEAD = 16           # bytes of Zenoh framing per message (approximate)
+
+
+def py_cmd(ns: str, module: str, *args: str) -> list[str]:
+    """Like nsutil.py_cmd; traffic probes get --rt (a loaded machine must not starve them:
+    the benchmark measures the router, not the generators)."""
+    extra = ["--rt"] if module == "netem.probes" else []
+    return _py_cmd(ns, module, *args, *extra)
 
 
 def _spawn(cmd: list[str], wait_ready: bool = True, timeout: float = 20.0) -> subprocess.Popen:
@@ -74,12 +82,14 @@ def _finish(p: subprocess.Popen, timeout: float = 30.0, term: bool = True) -> di
 
 
 def router_cmd(topo: Topology, trace: str, share: float, delay_ms: float, offset_s: float,
-               duration_s: float, log: Path, extra: list[str] | None = None) -> list[str]:
+               duration_s: float, log: Path, extra: list[str] | None = None,
+               time_scale: float = 1.0) -> list[str]:
     """argv of the router inside the topology's router namespace."""
     return py_cmd(topo.router, "adaptslam.cli", "netem", "run", "--up", trace, "--down", trace,
                   "--dev-if", topo.dev_if, "--edge-if", topo.edge_if,
                   "--link-scale", str(share), "--delay-ms", str(delay_ms),
-                  "--offset-s", str(offset_s), "--duration", str(duration_s),
+                  "--offset-s", str(offset_s), "--time-scale", str(time_scale),
+                  "--duration", str(duration_s),
                   "--interval-log", str(log), *(extra or []))
 
 
@@ -146,14 +156,15 @@ def measure_delay(topo: Topology, count: int = 15) -> dict[str, Any]:
 
 def measure_tcp(topo: Topology, trace_name: str, share: float, delay_ms: float,
                 duration_s: float, offset_s: float, workdir: Path,
-                with_delay: bool = True) -> dict[str, Any]:
+                with_delay: bool = True, time_scale: float = 1.0) -> dict[str, Any]:
     """Router + (delay probe) + one bulk TCP flow; per-interval fidelity."""
     from netem.cli import load_link_trace
 
     log = workdir / f"tcp-{share}-{offset_s}.jsonl"
     log.unlink(missing_ok=True)
     total = duration_s + WARMUP_S + (6.0 if with_delay else 2.0)
-    router = _spawn(router_cmd(topo, trace_name, share, delay_ms, offset_s, total + 5, log))
+    router = _spawn(router_cmd(topo, trace_name, share, delay_ms, offset_s, total + 5, log,
+                               time_scale=time_scale))
     try:
         ready_wall = time.monotonic()
         path = json.loads(router.ready_line)["path"]  # type: ignore[attr-defined]
@@ -168,7 +179,7 @@ def measure_tcp(topo: Topology, trace_name: str, share: float, delay_ms: float,
         sink_res = _finish(sink, term=False)
     finally:
         rres = _finish(router)
-    trace = load_link_trace(trace_name, 1.0, offset_s)
+    trace = load_link_trace(trace_name, time_scale, offset_s)
     recs = read_records(log)
     ev = evaluate_intervals(recs, trace, share, t_bulk + WARMUP_S, t_end)
     bulk_res = json.loads(bulk.stdout.strip().splitlines()[-1]) if bulk.stdout.strip() else {}
@@ -180,30 +191,34 @@ def measure_tcp(topo: Topology, trace_name: str, share: float, delay_ms: float,
 
 
 def measure_cpu_peak(topo: Topology, trace_name: str, share: float, delay_ms: float,
-                     workdir: Path) -> dict[str, Any]:
+                     workdir: Path, time_scale: float = 1.0) -> dict[str, Any]:
     """Router CPU (cores) in the trace's highest-capacity interval, bulk TCP saturating it."""
     from traces import load_trace
 
     tr = load_trace(trace_name)
     peak = int(np.argmax(tr.bps))
     offset = max(0.0, float(tr.starts_s[peak]) - WARMUP_S - 1.0)
-    res = measure_tcp(topo, trace_name, share, delay_ms, 4.0, offset, workdir, with_delay=False)
+    res = measure_tcp(topo, trace_name, share, delay_ms, 4.0 / time_scale, offset, workdir,
+                      with_delay=False, time_scale=time_scale)
     at_peak = [r for r in res["records"] if r["interval"] is not None
-               and abs(r["trace_t_start"] + offset - tr.starts_s[peak]) < 0.01]
-    return {"peak_interval": peak, "peak_mbps": float(tr.bps[peak] * share / 1e6),
+               and abs(r["trace_t_start"] * time_scale + offset - tr.starts_s[peak]) < 0.01]
+    return {"peak_interval": peak,
+            "peak_mbps": float(tr.bps[peak] * share * time_scale / 1e6),
             "router_cpu_cores": at_peak[0]["cpu_cores"] if at_peak else None,
             "softirq_cores_machine_at_peak": at_peak[0].get("softirq_cores_machine")
             if at_peak else None}
 
 
 def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float,
-                  duration_s: float, msg_bytes: int, workdir: Path) -> dict[str, Any]:
+                  duration_s: float, msg_bytes: int, workdir: Path,
+                  time_scale: float = 1.0) -> dict[str, Any]:
     """Zenoh BLOCK publisher (sender ns) → subscriber (receiver ns) through the router."""
     from netem.cli import load_link_trace
 
     log = workdir / f"zenoh-{share}.jsonl"
     log.unlink(missing_ok=True)
-    router = _spawn(router_cmd(topo, trace_name, share, delay_ms, 0.0, duration_s + 15, log))
+    router = _spawn(router_cmd(topo, trace_name, share, delay_ms, 0.0, duration_s + 15, log,
+                               time_scale=time_scale))
     ep = f"tcp/{RECEIVER_IP}:7447"
     try:
         sub = _spawn(py_cmd(topo.receiver, "netem.probes", "zsub", "--listen", ep))
@@ -219,7 +234,7 @@ def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float
     recs = read_records(log)
     if len(arr) < 4 or not recs:
         return {"zenoh_error": f"too few messages ({len(arr)}): {pub.stderr[-500:]}"}
-    trace = load_link_trace(trace_name, 1.0, 0.0)
+    trace = load_link_trace(trace_name, time_scale, 0.0)
     full = [r for r in recs if np.isfinite(r["trace_t_end"]) and r["interval"] is not None]
     w0 = float(np.median([r["wall_end"] - r["trace_t_end"] for r in full]))  # wall at trace 0
     t_arr = np.array([a[0] for a in arr])
@@ -251,19 +266,21 @@ def run_fidelity(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"netem fidelity: {reason}")
     cleanup_stale()
     share, delay_ms = float(args.link_scale), float(args.delay_ms)
-    out: dict[str, Any] = {"trace": args.trace, "link_scale": share,
+    ts = float(getattr(args, "time_scale", 1.0))
+    out: dict[str, Any] = {"trace": args.trace, "link_scale": share, "time_scale": ts,
                            "delay_ms_configured": delay_ms, "duration_s": args.duration}
     with tempfile.TemporaryDirectory(prefix="netem-fid-") as td, Topology.new() as topo:
         wd = Path(td)
-        tcp = measure_tcp(topo, args.trace, share, delay_ms, args.duration, args.offset_s, wd)
+        tcp = measure_tcp(topo, args.trace, share, delay_ms, args.duration, args.offset_s, wd,
+                          time_scale=ts)
         tcp.pop("records")
         out.update(tcp)
         out["delay_ms_measured"] = out.pop("one_way_up_ms_median", None)
         if not getattr(args, "no_cpu_peak", False):
-            out.update(measure_cpu_peak(topo, args.trace, share, delay_ms, wd))
+            out.update(measure_cpu_peak(topo, args.trace, share, delay_ms, wd, ts))
         if getattr(args, "zenoh", False):
             out.update(measure_zenoh(topo, args.trace, share, delay_ms, args.zenoh_duration,
-                                     args.msg_bytes, wd))
+                                     args.msg_bytes, wd, ts))
     out.pop("router_stderr_tail", None)
     return out
 
@@ -293,7 +310,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     for scale in (1.0, 0.05):
         a = argparse.Namespace(trace="foot1", duration=10.0 if quick else 30.0, zenoh=True,
                                zenoh_duration=8.0 if quick else 12.0, msg_bytes=40_000,
-                               link_scale=scale, delay_ms=20.0, offset_s=0.0,
+                               link_scale=scale, time_scale=1.0, delay_ms=20.0, offset_s=0.0,
                                no_cpu_peak=quick and scale != 1.0)
         r = run_fidelity(a)
         r["targets_met"] = targets_met(r)

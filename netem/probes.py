@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import itertools
 import json
+import os
 import signal
 import socket
 import struct
@@ -297,7 +298,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pps", type=float, default=1000.0)
     ap.add_argument("--cmd", choices=["start", "stop", "seek"])
     ap.add_argument("--t-s", type=float)
+    ap.add_argument("--rt", action="store_true",
+                    help="SCHED_FIFO (prio 1) for this process and threads it starts, so a "
+                    "loaded machine does not starve the traffic generator (benchmarks)")
     a = ap.parse_args(argv)
+    if a.rt:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     if a.kind == "tcp-sink":
