@@ -131,3 +131,28 @@ def test_stereo_disparity_matches_rendered_depth(which: str, request) -> None:
     err = np.abs(disparity - predicted)
     assert np.median(err) < 0.5 and np.mean(err < 1.5) > 0.85, (np.median(err), np.mean(err < 1.5))
     assert np.ptp(predicted) > 3.0    # the scene has depth variation, so the test can fail
+
+
+def test_rendered_texture_is_anchored_in_the_world(v102: Renderer) -> None:
+    """A surface point seen in frame 0 reprojects (ground-truth poses, real K + distortion)
+    onto its ORB match in frame 2: the images follow the trajectory, not just each other."""
+    l0, _, g0, _ = v102.render(0, with_geometry=True)
+    l2, _, _, _ = v102.render(2)
+    assert g0 is not None
+    orb = cv2.ORB_create(2000)
+    k0, d0 = orb.detectAndCompute(l0, None)
+    k2, d2 = orb.detectAndCompute(l2, None)
+    ms = [m for m in cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d0, d2)
+          if m.distance < 30 and k0[m.queryIdx].octave == 0 and k2[m.trainIdx].octave == 0]
+    p0 = np.float32([k0[m.queryIdx].pt for m in ms])
+    p2 = np.float64([k2[m.trainIdx].pt for m in ms])
+    pw = cv2.remap(g0.points_w, p0[:, :1], p0[:, 1:], cv2.INTER_LINEAR).reshape(-1, 3)
+    T_C_W = np.linalg.inv(v102.T_W_C0[2])
+    proj, _ = cv2.projectPoints(pw.astype(np.float64).reshape(-1, 1, 3),
+                                cv2.Rodrigues(T_C_W[:3, :3])[0], T_C_W[:3, 3],
+                                v102.calib.K0, v102.calib.D0)
+    err = np.linalg.norm(proj.reshape(-1, 2) - p2, axis=1)
+    moved = np.linalg.norm(v102.T_W_C0[2][:3, 3] - v102.T_W_C0[0][:3, 3])
+    assert len(err) >= 50 and moved > 0.02
+    # integer FAST positions in both frames alone give a median of ~0.5 px
+    assert np.median(err) < 0.8 and np.mean(err < 2.0) > 0.9, (np.median(err), len(err))
