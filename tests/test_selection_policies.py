@@ -240,3 +240,22 @@ def test_upload_unequal_sizes_best_single() -> None:
     sizes = {1: 100, 2: 34, 3: 33, 4: 33}
     up = get_policy("adaptslam").select_upload(g, [1, 2, 3, 4], [0], sizes, 100.0)
     assert up == [1]
+
+
+def test_upload_schur_reduction_is_exact() -> None:
+    """A large on-edge map is reduced to its boundary first; the choice must not change."""
+    from slam.selection import adaptslam as ad
+    from slam.selection.graphgen import RunModel, grow_graph
+    g = grow_graph(RunModel(n_keyframes=140, laps=2.0, seed=5))
+    edge, cands = list(range(100)), list(range(100, 140))
+    rng = np.random.default_rng(1)
+    sizes = {c: int(rng.integers(20_000, 60_000)) for c in cands}
+    budget = 0.4 * sum(sizes.values())
+    picked = ad.budgeted_upload(g, cands, edge, sizes, budget, H=5, l_thr=30, mode="exact")
+    old = ad.SCHUR_MIN_BASE
+    try:
+        ad.SCHUR_MIN_BASE = 10**9                       # no reduction
+        plain = ad.budgeted_upload(g, cands, edge, sizes, budget, H=5, l_thr=30, mode="exact")
+    finally:
+        ad.SCHUR_MIN_BASE = old
+    assert picked == plain and sum(sizes[c] for c in picked) <= budget

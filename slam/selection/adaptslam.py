@@ -13,7 +13,9 @@ that fits the budget (then uploaded first). On-edge keyframes not connected to t
 within K_g,edge are left out of the objective. Candidates are added by the budgeted top-h
 greedy (marginal log det gain per byte, best-single check; see greedy.py) among those that
 are adjacent to the current set; candidates with no path to the map cannot be valued by the
-objective and are not uploaded.
+objective and are not uploaded. With a large map, on-edge keyframes that touch no candidate
+are first eliminated exactly (Schur complement onto the map's boundary), so the per-step cost
+no longer grows with the size of K_g,edge.
 """
 
 from __future__ import annotations
@@ -32,10 +34,11 @@ from slam.selection.base import (
     validate_upload,
 )
 from slam.selection.greedy import grow, lazy_greedy_anchors
-from slam.selection.reuse import reduced_from_weights
+from slam.selection.reuse import logdet_or_ninf, reduced_from_weights
 from slam.uncertainty import PoseGraph
 
 FIXED_RULE_PROBLEM4 = "problem4-lazy-greedy"
+SCHUR_MIN_BASE = 40   # on-edge keyframes above which the map interior is eliminated first
 
 
 class Policy:
@@ -123,7 +126,23 @@ def budgeted_upload(graph: PoseGraph, cands: list[int], edge: list[int],
     universe = base + pool
     W = graph.weight_matrix(universe)
     wa = graph.weight_to_set(universe, [gauge])
+    nb = len(base)
+    kw: dict[str, Any] = {}
+    touch = (W[:nb, nb:] > 0).any(axis=1)                  # on-edge keyframes next to a cand.
+    if mode != "off" and nb > SCHUR_MIN_BASE and not touch.all():
+        # exact reduction: candidates only see the boundary of the map, so the interior is
+        # eliminated once (Schur complement); gains and the argmax are unchanged
+        A = reduced_from_weights(W, wa, np.arange(nb))
+        inner, bnd = np.flatnonzero(~touch), np.flatnonzero(touch)
+        Aii = A[np.ix_(inner, inner)]
+        Aib = A[np.ix_(inner, bnd)]
+        S = A[np.ix_(bnd, bnd)] - Aib.T @ np.linalg.solve(Aii, Aib)
+        keep = np.concatenate([bnd, np.arange(nb, len(universe))])
+        universe = [universe[i] for i in keep]
+        W, wa = W[np.ix_(keep, keep)], wa[keep]
+        kw = {"base_matrix": S, "logdet_offset": logdet_or_ninf(Aii), "beam_base_size": nb}
+        nb = bnd.size
     costs = np.zeros(len(universe))
-    costs[len(base):] = [float(sizes[c]) for c in pool]
-    res = grow(W, wa, len(base), costs=costs, budget=room, H=H, l_thr=l_thr, mode=mode)
+    costs[nb:] = [float(sizes[c]) for c in pool]
+    res = grow(W, wa, nb, costs=costs, budget=room, H=H, l_thr=l_thr, mode=mode, **kw)
     return prefix + [universe[i] for i in res.chosen]

@@ -70,10 +70,12 @@ SMALL_M = 48   # free-set size up to which child inverses are recomputed in one 
 
 
 def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
-                    frees: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+                    frees: np.ndarray, a: np.ndarray, w: np.ndarray, rebuild: bool = True
+                    ) -> np.ndarray:
     """Ĩ(free)⁻¹ of each child (frees (h, m+1)). Small m: one batched inverse of the freshly
-    built matrices (exact, no drift); large m: Woodbury + bordering from the parent's B."""
-    if frees.shape[1] <= SMALL_M:
+    built matrices (exact, no drift); large m (or `rebuild` False): Woodbury + bordering from
+    the parent's B."""
+    if rebuild and frees.shape[1] <= SMALL_M:
         U = W.shape[0]
         Wb = W.ravel().take((frees * U)[:, :, None] + frees[:, None, :])
         M = np.negative(Wb, out=Wb)
@@ -85,20 +87,30 @@ def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
 
 def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = None,
          costs: np.ndarray | None = None, budget: float | None = None, H: int = 5,
-         l_thr: int = 30, mode: ReuseMode = "exact", check: bool = False) -> GrowResult:
+         l_thr: int = 30, mode: ReuseMode = "exact", check: bool = False,
+         base_matrix: np.ndarray | None = None, logdet_offset: float = 0.0,
+         beam_base_size: int | None = None) -> GrowResult:
     """Top-h greedy growth (Alg. 2) from the base set, adding up to `max_add` candidates
     and/or keeping Σ costs ≤ budget. `costs` is indexed by universe index (only candidate
     entries are used). Returns the best state found. `check` (benchmarks/tests) evaluates every
     step with all three forms and records the largest |exact − direct| and |approx − direct|
-    in stats."""
+    in stats.
+
+    `base_matrix` replaces the base block Ĩ(base) (e.g. a Schur complement onto the base nodes
+    that touch candidates, with `logdet_offset` the log det of the eliminated block, so the
+    reported log det is still that of the full matrix); `beam_base_size` is the base size used
+    by the l_thr rule (default n_base). Not combinable with mode "off"."""
     U = W.shape[0]
     C = U - n_base
     budgeted = costs is not None
     if budgeted and budget is None:
         raise ValueError("grow: costs given without a budget")
+    if base_matrix is not None and (mode == "off" or check):
+        raise ValueError("grow: base_matrix cannot be used with direct evaluation")
     base = np.arange(n_base)
-    A0 = reduced_from_weights(W, wa, base)
-    ld0 = logdet_or_ninf(A0)
+    A0 = reduced_from_weights(W, wa, base) if base_matrix is None else base_matrix
+    ld0 = logdet_or_ninf(A0) + logdet_offset
+    nb_beam = n_base if beam_base_size is None else beam_base_size
     if not np.isfinite(ld0):
         raise ValueError("grow: base set is not connected to the anchors")
     Wc = W[:, n_base:] > 0                                   # (U, C) adjacency to candidates
@@ -114,7 +126,7 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
         n_chosen = len(beam.chosen[0])
         if (max_add is not None and n_chosen >= max_add) or C == 0:
             break
-        h = H if n_base + n_chosen <= l_thr else 1   # |Λ| counts the base (Problem 2)
+        h = H if nb_beam + n_chosen <= l_thr else 1   # |Λ| counts the base (Problem 2)
         ok = beam.masks
         if budgeted:
             ok = ok & (cost_c[None, :] <= (budget - beam.costs)[:, None] + 1e-9)
@@ -170,7 +182,8 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
         masks[np.arange(pk.size), cc[pk]] = False
         masks[np.arange(pk.size)[:, None], frees[:, n_base:] - n_base] = False
         Bs = (np.zeros((pk.size, 0, 0)) if last
-              else _child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk]))
+              else _child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk],
+                                   rebuild=base_matrix is None))
         beam = _Beam(F=frees, Bs=Bs,
                      lds=beam.lds[par] + g,
                      costs=beam.costs[par] + (cost_c[cc[pk]] if budgeted else 0.0),

@@ -166,19 +166,24 @@ def grow_inverse(B: np.ndarray, a: np.ndarray, w: float) -> np.ndarray:
     The new node is the last row/column."""
     m = B.shape[0]
     S = np.flatnonzero(a > 0)
+    out = np.empty((m + 1, m + 1))
+    top = out[:m, :m]
     if S.size:
         r = np.sqrt(a[S])
         G = B[:, S] * r                                    # (m, s)
-        M = np.eye(S.size) + r[:, None] * B[np.ix_(S, S)] * r[None, :]
+        M = r[:, None] * B[np.ix_(S, S)] * r[None, :]
+        M[np.diag_indices_from(M)] += 1.0
         X = np.linalg.solve(M, np.column_stack([G.T, r]))  # (s, m+1)
-        Ainv = B - G @ X[:, :m]
+        np.matmul(G, X[:, :m], out=top)
+        np.subtract(B, top, out=top)                       # (A + diag a)⁻¹
         schur = w + float(r @ X[:, m])                     # d − aᵀ(A')⁻¹a
-        u = Ainv[:, S] @ a[S]
+        u = top[:, S] @ a[S]
     else:
-        Ainv, schur, u = B, w, np.zeros(m)
-    out = np.empty((m + 1, m + 1))
-    out[:m, :m] = Ainv + np.outer(u, u) / schur
-    out[:m, m] = u / schur
-    out[m, :m] = u / schur
+        top[...] = B
+        schur, u = w, np.zeros(m)
+    v = u / schur
+    top += np.multiply.outer(v, u)
+    out[:m, m] = v
+    out[m, :m] = v
     out[m, m] = 1.0 / schur
     return out
