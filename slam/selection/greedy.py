@@ -201,7 +201,7 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     return GrowResult(chosen=chosen, logdet=ld, logdet_base=ld0, stats=stats)
 
 
-def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 8
+def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 32
                         ) -> tuple[list[int], float, dict]:
     """Problem 4: choose ≤ l_f pool anchors maximising log det(A + Σ_f diag(Wfp[:, f])).
 
