@@ -85,6 +85,8 @@ def spec_overrides(spec: RunSpec) -> list[str]:
           f"link.share={spec.share}"]
     if spec.max_frames is not None:
         ov.append(f"run.max_frames={spec.max_frames}")
+    if spec.time_scale != 1.0:
+        ov.append(f"link.time_scale={spec.time_scale}")
     if spec.l_loc is not None:
         suffix = "stereo" if spec.mode == "stereo" else "inertial"
         ov += [f"selection.l_loc_{suffix}={spec.l_loc}", f"selection.l_f_{suffix}={spec.l_f}"]
@@ -158,12 +160,15 @@ def compose_available() -> str | None:
     return None
 
 
-def compose_command(spec: RunSpec, out_dir: Path) -> tuple[list[str], dict[str, str]]:
-    """`scripts/run-trace.sh TRACE SEQUENCE POLICY MODE` (as `make run-trace` calls it), the spec
-    also in its environment (TRACE SEQUENCE POLICY MODE SEED RUN_ID OUT_DIR SHARE MAX_FRAMES)."""
+def compose_command(spec: RunSpec, out_dir: Path, timeout_s: float = DEFAULT_TIMEOUT_S
+                    ) -> tuple[list[str], dict[str, str]]:
+    """`scripts/run-trace.sh TRACE SEQUENCE POLICY MODE` (as `make run-trace` calls it) with
+    RUN_ID = the run key, LINK_SCALE = share, TIME_SCALE, RUN_TIMEOUT_S in its environment
+    (also SEED OUT_DIR MAX_FRAMES for scripts that read them). Output: <results>/<key>/."""
     env = dict(os.environ, TRACE=str(spec.constraint.trace), SEQUENCE=spec.sequence,
                POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=spec.key,
-               OUT_DIR=str(out_dir), SHARE=str(spec.share))
+               OUT_DIR=str(out_dir), SHARE=str(spec.share), LINK_SCALE=str(spec.share),
+               TIME_SCALE=str(spec.time_scale), RUN_TIMEOUT_S=str(int(timeout_s)))
     if spec.max_frames is not None:
         env["MAX_FRAMES"] = str(spec.max_frames)
     return ["bash", str(RUN_TRACE_SCRIPT), str(spec.constraint.trace), spec.sequence,
@@ -182,23 +187,34 @@ def compose_output(spec: RunSpec, run_dir: Path) -> Path | None:
 
 
 def run_subprocess(cmd: list[str], log_dir: Path, timeout_s: float,
-                   env: dict[str, str] | None = None) -> tuple[int | None, str]:
+                   env: dict[str, str] | None = None) -> tuple[int | None, str, float | None]:
     """Run `cmd` in its own process group, stdout/stderr to log_dir; kill the group on timeout.
-    Returns (exit code or None on timeout, last stderr lines)."""
+    Returns (exit code or None on timeout, last stderr lines, CPU seconds user+sys of the
+    child and its reaped descendants — os.wait4 — or None)."""
     log_dir.mkdir(parents=True, exist_ok=True)
+    cpu: float | None = None
     with open(log_dir / "stdout.log", "wb") as out, open(log_dir / "stderr.log", "wb") as err:
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=PROJECT_ROOT, env=env,
                                 start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        rc: int | None = None
         try:
-            rc: int | None = proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            _kill_group(proc)
-            rc = None
+            while True:
+                pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
+                if pid == proc.pid:
+                    rc = os.waitstatus_to_exitcode(status)
+                    proc.returncode = rc
+                    cpu = ru.ru_utime + ru.ru_stime
+                    break
+                if time.monotonic() > deadline:
+                    _kill_group(proc)
+                    break
+                time.sleep(0.2)
         except BaseException:
             _kill_group(proc)
             raise
     tail = (log_dir / "stderr.log").read_text(errors="replace").strip().splitlines()[-8:]
-    return rc, "\n".join(tail)
+    return rc, "\n".join(tail), cpu
 
 
 def _kill_group(proc: subprocess.Popen[bytes]) -> None:
@@ -227,8 +243,8 @@ def record_failure(db: Path, spec: RunSpec, error: str, run_dir: Path | None,
 
 
 def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
-                 device_dir: Path | None = None, config: dict[str, Any] | None = None
-                 ) -> tuple[str, float | None, str | None]:
+                 device_dir: Path | None = None, config: dict[str, Any] | None = None,
+                 cpu_s: float | None = None) -> tuple[str, float | None, str | None]:
     """Evaluate the device out dir into the store under spec.key. Returns (status, ATE, error):
     a run is complete only with a finite RMS ATE."""
     from evaluation.report import write_run_report
@@ -245,8 +261,11 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
         with ResultsStore(db) as st:
             row, mets = st.get_run(spec.key), st.metrics(spec.key)
             mets.update(summary_metrics(device_dir or run_dir))
+            mets["run_wall_s"] = (seconds, "s")
+            mets["run_cpu_s"] = (cpu_s, "s")
             meta = {**row["extra"], **store_meta(spec), "config": row["config"] or config or {},
                     "run_dir": row["run_dir"], "scale": row["scale"], "seconds": seconds,
+                    "cpu_s": cpu_s,
                     "status": "complete" if ok else "incomplete"}
             if err:
                 meta["error"] = err
@@ -299,10 +318,10 @@ def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOu
         atomic_write_text(run_dir / "spec.yaml", yaml.safe_dump(
             {"key": spec.key, "sweep": spec.sweep, **spec.spec_dict()}, sort_keys=True))
         if spec.edge == "compose":
-            cmd, env = compose_command(spec, run_dir / "device")
+            cmd, env = compose_command(spec, run_dir / "device", timeout_s)
         else:
             cmd, env = device_command(spec, run_dir / "config.yaml", run_dir / "device"), None
-        rc, tail = run_subprocess(cmd, run_dir, timeout_s, env)
+        rc, tail, cpu_s = run_subprocess(cmd, run_dir, timeout_s, env)
         secs = time.monotonic() - t0
         if rc is None:
             err = f"timed out after {timeout_s:.0f} s"
@@ -322,7 +341,7 @@ def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOu
                 record_failure(db, spec, err, run_dir, secs, cfg)
                 return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
             device_dir = found
-        status, ate, err = evaluate_run(db, spec, run_dir, secs, device_dir, cfg)
+        status, ate, err = evaluate_run(db, spec, run_dir, secs, device_dir, cfg, cpu_s)
         return RunOutcome(spec, status, time.monotonic() - t0, err, ate, run_dir)
     except Exception as e:  # any failure is recorded, never dropped
         secs = time.monotonic() - t0

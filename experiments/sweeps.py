@@ -95,12 +95,16 @@ class RunSpec:
     edge: str
     seed: int
     max_frames: int | None = None
+    time_scale: float = 1.0         # link.time_scale (compose runs play in real time × this)
     sweep: str = field(default="", compare=False)
 
     def spec_dict(self, with_seed: bool = True) -> dict[str, object]:
-        """Everything that determines the run (not the sweep name)."""
+        """Everything that determines the run (not the sweep name). Fields added after
+        KEY_VERSION 1 are left out at their default, so earlier keys stay valid."""
         d = asdict(self)
         d.pop("sweep")
+        if d["time_scale"] == 1.0:
+            d.pop("time_scale")
         if not with_seed:
             d.pop("seed")
         d["key_version"] = KEY_VERSION
@@ -155,6 +159,7 @@ class Sweep:
     edge: Edge = "inproc"
     share: float = DEFAULT_SHARE
     trials: int = DEFAULT_TRIALS
+    time_scale: float = 1.0
     notes: str = ""
 
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
@@ -204,7 +209,7 @@ class Sweep:
                        upload_policy=upload, l_loc=l_loc if bounded else None,
                        l_f=min(ms.l_f, l_loc - 1) if bounded else None, constraint=con,
                        share=self.share, edge=edge, seed=0, max_frames=max_frames,
-                       sweep=self.name)
+                       time_scale=self.time_scale, sweep=self.name)
 
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
@@ -225,7 +230,10 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig6", "Fig. 6: RMS ATE under 4G pedestrian traces (EuRoC V102, testbed)",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
           constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
-          edge="compose", notes="device/netem/edge containers (scripts/run-trace.sh)"),
+          edge="compose", time_scale=0.25,
+          notes="device/netem/edge containers (scripts/run-trace.sh), played at 0.25× real "
+          "time with the trace stretched by 4× and its capacity × 0.25 (DESIGN §5) so the "
+          "Python device keeps up"),
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),

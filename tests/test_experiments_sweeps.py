@@ -180,3 +180,14 @@ def test_fig6_without_the_testbed_fails_clearly(tmp_path: Path) -> None:
     with pytest.raises(runner.SweepUnavailableError, match="compose testbed cannot run"):
         runner.run_specs(specs, tmp_path / "r.sqlite", tmp_path / "runs", progress=False)
     assert not (tmp_path / "runs").exists()
+
+
+def test_timeouts_kill_the_run_and_are_recorded(tmp_path: Path) -> None:
+    spec = get_sweep("table1").expand(trials=1, sequences=("euroc-micro",),
+                                      policies=("random",), edge="none")[0]
+    db = tmp_path / "r.sqlite"
+    summ = runner.run_specs([spec], db, tmp_path / "runs", timeout_s=0.5, progress=False)
+    assert "timed out" in str(summ.failed[0].error)
+    with ResultsStore(db) as st:
+        assert st.get_run(spec.key)["status"] == "incomplete"
+        assert "timed out" in st.get_run(spec.key)["extra"]["error"]
