@@ -146,6 +146,9 @@ def run(args: Any) -> dict[str, Any]:
         full = grow_graph(model)
         source = {"generator": "graphgen.RunModel", **model.__dict__}
     ids = full.ids()
+    if len(ids) < 40:
+        raise ValueError(f"{graph_file or 'graph'}: {len(ids)} keyframes; the selection "
+                         "benchmark needs at least 40")
     # brute force in the timing grid only where cheap; the gap study below uses the full cap
     policies = {name: get_policy(name, _Cfg(bruteforce_max_combinations=50_000))
                 for name in POLICY_MODULES}
@@ -153,6 +156,8 @@ def run(args: Any) -> dict[str, Any]:
     headline: dict[str, Any] = {}
     rhos = (20,) if tiny else (20, 60) if quick else RHOS
     for rho in rhos:
+        if len(ids) < rho + 12:        # a recorded graph shorter than this case
+            continue
         snaps = _snapshots(ids, rho, n_snap)
         graphs = {pos: _prefix_graph(full, ids[: pos + 1]) for pos in snaps}
         for l_loc in (10,) if tiny else L_LOCS:
@@ -234,6 +239,8 @@ def run(args: Any) -> dict[str, Any]:
     upload = _upload_bench(full, ids, repeats, tiny)
     gap1 = gaps["problem1"]["adaptslam"]["max"]
     gap3 = gaps["problem3"]["adaptslam"]["max"]
+    if not grid:
+        raise ValueError(f"{graph_file or 'graph'}: too few keyframes for every case")
     res: dict[str, Any] = {
         "source": source,
         "quick": quick,
@@ -290,6 +297,8 @@ def _bruteforce_gaps(full: PoseGraph, ids: list[int], quick: bool, tiny: bool = 
         for case in cases:
             rho, l_loc = case[0], case[1]
             l_f = case[2] if len(case) > 2 else 0
+            if len(ids) < rho + 20:
+                continue
             for pos in _snapshots(ids, rho + 8, n_snap):
                 g = _prefix_graph(full, ids[: pos + 1])
                 k, cands = ids[pos], ids[pos - rho: pos]
@@ -322,6 +331,8 @@ def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = Fa
     cases = (("timing", 20, 30), ("gap", 8, 10)) if tiny else (("timing", 60, 120),
                                                                ("gap", 14, 30))
     for label, rho, n_edge in cases:
+        if len(ids) < rho + 4:
+            continue
         g = _prefix_graph(full, ids[: pos + 1])
         cands, edge = ids[pos - rho + 1: pos + 1], ids[max(0, pos - rho - n_edge + 1):
                                                        pos - rho + 1]
@@ -349,10 +360,16 @@ def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = Fa
             out["cpu_ms_per_selection"] = cpu_up
         else:
             ref = glob["bruteforce"]
+            if ref is None:
+                continue
             out["gap_rho"] = rho
             out["gap_vs_bruteforce"] = {p: (None if u is None else round(_gap(u, ref), 6))
                                         for p, u in glob.items() if p != "bruteforce"}
     return out
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4%}"
 
 
 def format_table(res: dict[str, Any]) -> str:
@@ -390,19 +407,20 @@ def format_table(res: dict[str, Any]) -> str:
                           for p, v in gp.items() if p != "cases")
         lines.append(f"  {label} cases {gp['cases']}: {cells}")
     up = res["upload"]
-    lines += ["", f"upload (Problem 2), rho={up['rho']}: wall ms "
-              + ", ".join(f"{p}={v}" for p, v in up["ms_per_selection"].items()),
-              "  cpu ms " + ", ".join(f"{p}={v}" for p, v in up["cpu_ms_per_selection"].items()),
-              f"upload global-Unc gap to brute force (rho={up['gap_rho']}): "
-              + ", ".join(f"{p}={v}" for p, v in up["gap_vs_bruteforce"].items())]
+    lines += ["", f"upload (Problem 2), rho={up.get('rho')}: wall ms "
+              + ", ".join(f"{p}={v}" for p, v in up.get("ms_per_selection", {}).items()),
+              "  cpu ms " + ", ".join(f"{p}={v}" for p, v in
+                                      up.get("cpu_ms_per_selection", {}).items()),
+              f"upload global-Unc gap to brute force (rho={up.get('gap_rho')}): "
+              + ", ".join(f"{p}={v}" for p, v in up.get("gap_vs_bruteforce", {}).items())]
     t = res["targets"]
     hc = res["headline_case"]
     lines += ["", f"headline (rho={hc['rho']}, l_loc={hc['l_loc']}): "
               f"reuse speed-up {res['reuse_speedup']}x, "
               f"reuse max |err| {res['reuse_max_abs_err']:.1e}, approx max |err| "
               f"{res['approx_max_abs_err']:.2e}, AdaptSLAM gap to brute force: Problem 1 "
-              f"{res['adaptslam_over_bruteforce_unc_gap']:.4%}, Problem 3 "
-              f"{res['adaptslam_over_bruteforce_unc_gap_problem3']:.4%}; AdaptSLAM "
+              f"{_pct(res['adaptslam_over_bruteforce_unc_gap'])}, Problem 3 "
+              f"{_pct(res['adaptslam_over_bruteforce_unc_gap_problem3'])}; AdaptSLAM "
               f"{res['ms_per_selection'].get('adaptslam')} ms wall, "
               f"{res['cpu_ms_per_selection'].get('adaptslam')} ms CPU; reuse speed-up CPU "
               f"{res['reuse_speedup_cpu']}x",
