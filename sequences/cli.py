@@ -52,16 +52,21 @@ def register(subparsers: Any) -> None:
     pr = sub.add_parser("render", help="render a stereo sequence along the real trajectory",
                         description="Render stereo images at the real camera timestamps along the "
                         "real ground-truth trajectory, with the real calibration (intrinsics, "
-                        "distortion, T_BS), of a textured room at the dimensions of the real "
-                        "one; writes ASL layout with the real IMU stream and ground truth. "
+                        "distortion — rendered through the distortion model — and T_BS), of a "
+                        "textured room (8 x 8.5 x 3.5 m for EuRoC Vicon room 1, 7 x 5.8 x 3 m for "
+                        "TUM-VI: estimates enclosing all ground truth with margin) with boxes; "
+                        "writes ASL layout with the real IMU stream and ground truth. "
+                        "Output: <cache>/renders/<name>-<seed>"
+                        "[-s<start>][-n<frames>], loadable by `sequences info`/load_sequence. "
                         "Deterministic per seed, parallel, cached (skipped if an identical "
                         "render exists), atomic (temp dir + rename).")
-    pr.add_argument("name", help="V101, V102, V103, room1, room6 (or euroc-micro)")
+    pr.add_argument("name", help="V101, V102, V103, room1 or room6")
     pr.add_argument("--frames", type=int, default=None, help="render only the first N frames")
     pr.add_argument("--start", type=int, default=0,
                     help="first frame (index among frames covered by ground truth)")
     pr.add_argument("--out", default=None,
-                    help="output folder (default <cache>/renders/<name>-<seed>[-n<frames>])")
+                    help="output folder (default <cache>/renders/<name>-<seed>[-s<start>]"
+                    "[-n<frames>])")
     pr.add_argument("--seed", type=int, default=0, help="scene/texture seed (default 0)")
     pr.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     pr.add_argument("--force", action="store_true", help="re-render even if cached")
