@@ -10,6 +10,7 @@ render.json (manifest with the hash of all inputs; deterministic) and render-sta
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import multiprocessing
@@ -39,9 +40,10 @@ def _png_params() -> list[int]:
 
 
 def _source_hash() -> str:
+    """Hash of the renderer's code (AST, so comments and formatting do not invalidate caches)."""
     h = hashlib.sha256()
     for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
+        h.update(f.name.encode() + b"\0" + ast.dump(ast.parse(f.read_text())).encode())
     return h.hexdigest()
 
 

@@ -19,9 +19,10 @@ MIP_LEVELS = 4
 CLEARANCE_M = 0.6             # boxes keep this distance from every trajectory point
 
 # Room sizes (x, y, z) in metres, centred on the trajectories' xy extent, floor z = 0.
-# Vicon room 1: the ~8 m x 8.5 m x 3.5 m EuRoC room (ground truth spans 4.5 x 5.9 x 1.7 m).
-# TUM-VI room: its size is not in the shared data; extent of room1+room6 (3.7 x 2.6 m,
-# z 0.9..1.9) + 1.6 m on each side, 3 m high.
+# Neither room's real size is in the shared data; these are estimates that enclose all
+# ground truth of the room's sequences with margin. Vicon room 1: 8 x 8.5 x 3.5 m (V101-V103
+# ground truth spans 4.5 x 5.9 m, z 0.8..2.5 m: >= 1.3 m margin in x/y, 0.96 m to the
+# ceiling). TUM-VI room: room1+room6 span 3.7 x 2.6 m, z 0.9..1.9 m; + ~1.6 m each side.
 ROOM_SIZE_M: dict[str, tuple[float, float, float]] = {
     "vicon_room1": (8.0, 8.5, 3.5),
     "tumvi_room": (7.0, 5.8, 3.0),
