@@ -188,8 +188,11 @@ def read_asl(root: Path, name: str | None = None, groundtruth: Path | None = Non
     shared = Path(shared) if shared is not None else shared_root()
     calib_dir = calibration_dir(shared, fam)
     imu_yaml = mav0 / "imu0" / "sensor.yaml"
-    imu_noise = read_imu_sensor_yaml(imu_yaml if imu_yaml.is_file()
-                                     else calib_dir / "kalibr_imu_chain.yaml")
+    try:
+        imu_noise = read_imu_sensor_yaml(imu_yaml)
+    except (FileNotFoundError, ValueError):
+        # some exports (e.g. TUM-VI) carry no noise densities: use the family's Kalibr chain
+        imu_noise = read_imu_sensor_yaml(calib_dir / "kalibr_imu_chain.yaml")
     orb = read_orb_settings(calib_dir / "orbslam3_stereo.yaml")
     calib = stereo_from_sensors(c0, c1, imu_noise, orb, mav0)
 

@@ -205,8 +205,8 @@ def read_camera_sensor_yaml(path: Path) -> CameraSensor:
     res = as_matrix(yfield(d, "resolution", path), "resolution", path, (2,))
     intr = as_matrix(yfield(d, "intrinsics", path), "intrinsics", path, (4,))
     model = _distortion_model(yfield(d, "distortion_model", path), "distortion_model", path)
-    D = as_matrix(yfield(d, "distortion_coefficients", path), "distortion_coefficients", path,
-                  (4,))
+    dkey = "distortion_coefficients" if "distortion_coefficients" in d else "distortion_coeffs"
+    D = as_matrix(yfield(d, dkey, path), dkey, path, (4,))
     rate = as_float(d.get("rate_hz", 20), "rate_hz", path)
     return CameraSensor(int(res[0]), int(res[1]), _K(*intr), D, model, T, rate)
 
