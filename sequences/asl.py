@@ -190,7 +190,11 @@ def read_asl(root: Path, name: str | None = None, groundtruth: Path | None = Non
     imu_yaml = mav0 / "imu0" / "sensor.yaml"
     try:
         imu_noise = read_imu_sensor_yaml(imu_yaml)
-    except (FileNotFoundError, ValueError):
+    except FileNotFoundError:
+        imu_noise = read_imu_sensor_yaml(calib_dir / "kalibr_imu_chain.yaml")
+    except ValueError as e:
+        if "missing field" not in str(e):
+            raise
         # some exports (e.g. TUM-VI) carry no noise densities: use the family's Kalibr chain
         imu_noise = read_imu_sensor_yaml(calib_dir / "kalibr_imu_chain.yaml")
     orb = read_orb_settings(calib_dir / "orbslam3_stereo.yaml")
