@@ -177,3 +177,16 @@ def test_zenoh_capacity_query_and_seek(topo: Topology, tmp_path: Path) -> None:
     cls = subprocess.run(ns_cmd(topo.router, "tc", "qdisc", "show", "dev", topo.edge_if),
                          capture_output=True, text=True).stdout
     assert "htb" not in cls    # teardown removed the shaper
+
+
+def test_zenoh_block_bytes_cross_the_router(topo: Topology, tmp_path: Path) -> None:
+    """Zenoh (shm off) BLOCK publishing: rate = trace rate, no loss, in order, and the
+    router's egress counters carry the application's bytes (+ TCP/IP/Ethernet headers)."""
+    from netem.fidelity import measure_zenoh
+
+    res = measure_zenoh(topo, str(csv_trace(tmp_path, [(0, 4.0)])), 1.0, 5.0, 4.0, 20_000,
+                        tmp_path)
+    assert "zenoh_error" not in res, res
+    assert res["zenoh_lost"] == 0 and res["zenoh_in_order"]
+    assert abs(res["zenoh_rate_err_pct"]) < 3.0
+    assert 0.94 <= res["zenoh_app_over_egress_bytes"] <= 0.965
