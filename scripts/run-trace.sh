@@ -77,6 +77,8 @@ if [ -n "$why" ]; then
   echo "in-process path ($why)" >"$run_dir/PATH"
   say "results in $run_dir/ (in-process path, not containers: $why):"
   ls -1 "$run_dir" | sed 's/^/    /'
+  "$BIN/python" -c 'import sys; from pathlib import Path; sys.path.insert(0, "scripts")
+import stack; print(stack.headline(Path(sys.argv[1])))' "$run_dir"
   exit 0
 fi
 

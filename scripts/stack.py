@@ -27,6 +27,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -522,6 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", type=Path, required=True, help="host cache root (renders)")
     p.add_argument("--results", type=Path, required=True, help="host results root")
     args = p.parse_args(argv)
+    # make's/CI's SIGTERM takes the same clean-up path as Ctrl-C (containers always removed)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     run_dir = args.results / args.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "INCOMPLETE").write_text("running\n")

@@ -45,8 +45,9 @@ def docker_unavailable() -> str | None:
 
 def run_trace(results: Path, run_id: str, extra_env: dict[str, str]) -> tuple[int, str]:
     """Run scripts/run-trace.sh (output streamed to the test log) and return (rc, output)."""
-    env = dict(os.environ, ADAPTSLAM_RESULTS=str(results), RUN_ID=run_id, **SMOKE_ENV,
-               **extra_env)
+    env = dict(os.environ, ADAPTSLAM_RESULTS=str(results), RUN_ID=run_id)
+    env.update(SMOKE_ENV)
+    env.update(extra_env)
     p = subprocess.Popen(["scripts/run-trace.sh", "foot3", "euroc-micro", "adaptslam", "stereo"],
                          cwd=PROJECT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)
@@ -68,6 +69,7 @@ def check_run_outputs(run_dir: Path) -> dict:
     assert ate is not None and math.isfinite(ate) and ate <= 0.1, f"ATE {ate}"
     summary = json.loads((run_dir / "device" / "summary.json").read_text())
     link = summary["edge_link"]
+    link = link.get("uploader", link)      # in-process runs nest the uploader's counters
     assert link["uploaded"] > 0, link
     assert link["in_flight"] == 0 and link["acks"] >= link["uploaded"], link
     return summary
@@ -78,7 +80,8 @@ def test_smoke_compose(tmp_path: Path) -> None:
     run_id = f"smoke-{time.strftime('%Y%m%d-%H%M%S')}"
     if reason:
         print(f"\ndocker smoke: {reason}; running the in-process path instead")
-        rc, out = run_trace(tmp_path, run_id, {"NO_DOCKER": "1"})
+        # in process the sequence plays as fast as it computes: no time-scale needed
+        rc, out = run_trace(tmp_path, run_id, {"NO_DOCKER": "1", "TIME_SCALE": "1"})
         assert rc == 0, out[-2000:]
         check_run_outputs(tmp_path / run_id)
         pytest.skip(f"Docker unavailable ({reason}): the in-process path ran and passed instead")
