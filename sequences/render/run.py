@@ -55,9 +55,11 @@ def _raise_exit(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def _render_frame(i: int) -> int:
+def _render_frame(i: int) -> float:
+    """Render + write frame i; returns the CPU seconds this process spent on it."""
     import cv2
 
+    cpu0 = time.process_time()
     r: Renderer = _STATE["renderer"]
     tmp: Path = _STATE["tmp"]
     left, right, _, _ = r.render(i)
@@ -67,7 +69,7 @@ def _render_frame(i: int) -> int:
         if not ok:
             raise RuntimeError(f"PNG encoding failed for frame {i}")
         (tmp / "mav0" / cam / "data" / f"{t}.png").write_bytes(buf.tobytes())
-    return i
+    return time.process_time() - cpu0
 
 
 def _copy_rows(src: Path, dst: Path, t0: int, t1: int) -> int:
@@ -179,15 +181,17 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
             from tqdm import tqdm
 
             bar = tqdm(total=len(r), unit="frame", desc=f"render {r.entry.name}")
+        cpu_s = 0.0
         if workers == 1:
             for i in range(len(r)):
-                _render_frame(i)
+                cpu_s += _render_frame(i)
                 if bar:
                     bar.update()
         else:
             ctx = multiprocessing.get_context("fork")
             with ctx.Pool(workers, initializer=_init_worker) as pool:
-                for _ in pool.imap_unordered(_render_frame, range(len(r)), chunksize=4):
+                for c in pool.imap_unordered(_render_frame, range(len(r)), chunksize=4):
+                    cpu_s += c
                     if bar:
                         bar.update()
         if bar:
@@ -195,6 +199,8 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
         dt = time.perf_counter() - t0
         (tmp / RENDER_MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
         stats = {"frames": len(r), "render_s": dt, "frames_per_s": len(r) / dt,
+                 "cpu_ms_per_frame": 1e3 * cpu_s / len(r),
+                 "frames_per_s_per_core_cpu": len(r) / max(cpu_s, 1e-9),
                  "setup_s": setup_s, "workers": workers, **rows}
         (tmp / "render-stats.json").write_text(json.dumps(stats, indent=1) + "\n")
         if out.exists():
@@ -210,7 +216,10 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     line = (f"{r.entry.name}: rendered {len(r)} stereo frames in {dt:.1f} s "
-            f"({len(r) / dt:.2f} frames/s, {workers} workers; setup {setup_s:.1f} s) -> {out}")
+            f"({len(r) / dt:.2f} frames/s wall, {workers} workers; CPU "
+            f"{stats['cpu_ms_per_frame']:.0f} ms/stereo frame = "
+            f"{stats['frames_per_s_per_core_cpu']:.1f} frames/s per busy core; "
+            f"setup {setup_s:.1f} s) -> {out}")
     return {"cached": False, "out": str(out), **stats, "line": line}
 
 
