@@ -126,6 +126,8 @@ class Router:
     def start(self) -> None:
         """Check interfaces, detect the delay path, install shaping/delay/loss, telemetry."""
         s = self.s
+        if os.geteuid() != 0:
+            raise ValueError("netem run needs root (CAP_NET_ADMIN) for tc and iptables")
         for dev in (s.dev_if, s.edge_if):
             if not Path(f"/sys/class/net/{dev}").exists():
                 raise ValueError(f"interface {dev!r} does not exist in this network namespace")
@@ -462,7 +464,8 @@ class Router:
 
 
 def run_router(s: RouterSettings) -> int:
-    """Start, serve, tear down. 0 = normal end, 3 = fault (printed)."""
+    """Start, serve, tear down. 0 = normal end, 3 = fault (printed); setup problems raise
+    ValueError (one line from the CLI, exit 2) after cleaning up."""
     r = Router(s)
     failed = False
 
@@ -471,7 +474,12 @@ def run_router(s: RouterSettings) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     try:
-        r.start()
+        try:
+            r.start()
+        except (RuntimeError, OSError, subprocess.SubprocessError) as e:
+            if isinstance(e, RouterFaultError):
+                raise
+            raise ValueError(f"router setup failed: {e}") from e
         print(json.dumps({"event": "ready", "path": r.path, "pid": os.getpid(),
                           "settings": {k: v for k, v in asdict(s).items()
                                        if k not in ("up", "down")}}, default=str), flush=True)
