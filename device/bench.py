@@ -1,0 +1,241 @@
+"""`adaptslam bench device`: tracking fps, pose-only optimiser cost, and local-map latency per
+policy on ONE recorded keyframe stream (the paper's Table I: mean ± std ms of local-map
+construction (selection) + optimisation (local BA)).
+
+The keyframe stream is recorded once (tracking + inline local mapping with DropOldest), each
+keyframe snapshotted as inserted (features, map-point links, new points, pose); it is then
+replayed into a fresh map for every policy, so every policy sees identical keyframes.
+Sources: the V102/V101 render when present (first N frames), else the synthetic room.
+The 1-minute load average is reported: this 2-core machine is shared, so absolute times vary.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adaptslam.config import LOCAL_POLICIES, Config, load_config
+from device.metrics import percentiles
+
+TABLE_ORDER = ("random", "drop_oldest", "orbbuf", "bruteforce", "orbslam3", "adaptslam")
+
+
+@dataclass
+class KfSnapshot:
+    """One keyframe as tracking inserted it + the map points it created."""
+
+    kf: Any
+    new_idx: np.ndarray
+    new_ids: np.ndarray
+    new_pos: np.ndarray
+
+
+def _sequence(name: str) -> tuple[Any, str]:
+    """(sequence, name) or (None, "synthetic") when it is not available here."""
+    from adaptslam.paths import DataNotFoundError
+    from sequences import load_sequence
+
+    try:
+        return load_sequence(name), name
+    except (DataNotFoundError, FileNotFoundError, ValueError):
+        return None, "synthetic"
+
+
+def tracking_fps(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
+    """Run the device loop on `frames` frames (threaded mapping) and report tracking cost."""
+    import tempfile
+    from pathlib import Path
+
+    from device.run import run_device
+
+    c = copy.deepcopy(cfg)
+    c.run.max_frames = frames
+    with tempfile.TemporaryDirectory() as d:
+        s = run_device(c, Path(d), sequence=seq)
+    lat = s["latency_ms"]
+    return {"frames": s["processed"], "tracked": s["tracked"], "keyframes": s["keyframes"],
+            "tracking_fps": s["tracking_fps"], "loop_fps": s["fps"],
+            "tracking_ms": lat["tracking"], "orb_ms_p50": lat["orb"].get("p50"),
+            "stereo_ms_p50": lat["stereo"].get("p50"), "track_ms_p50": lat["track"].get("p50"),
+            "ate_rmse_m": s.get("ate", {}).get("rmse_m")}
+
+
+def record_stream(seq: Any, cfg: Config, frames: int) -> tuple[list[KfSnapshot], Any, Any]:
+    """Track `frames` frames with inline DropOldest local mapping; snapshot each keyframe."""
+    from device.run import camera_of
+    from slam.features import OrbExtractor
+    from slam.local_mapping import LocalMapper
+    from slam.map import Map
+    from slam.selection import get_policy
+    from slam.tracking import Tracker, TrackerConfig
+    from slam.uncertainty import PoseGraph
+
+    cam, rect = camera_of(seq)
+    orb = seq.calib.orb
+    ex = OrbExtractor(cfg.run.n_features, orb.scale_factor, orb.n_levels, orb.ini_th_fast,
+                      orb.min_th_fast)
+    mp = Map(orb.scale_factor, orb.n_levels)
+    tr = Tracker(cam, ex, mp, TrackerConfig(camera_rate_hz=seq.calib.camera_rate_hz))
+    l_loc, l_f = cfg.local_map_sizes("stereo")
+    graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)
+    lm = LocalMapper(mp, cam, rect.T_B_C0rect, get_policy("drop_oldest", cfg.selection), graph,
+                     l_loc, l_f, False, orb.scale_factor, cfg.run.ba_iterations)
+    stream: list[KfSnapshot] = []
+    T_w_c0 = np.asarray(rect.T_B_C0rect, np.float64)
+    for i in range(min(frames, len(seq.cam_t_ns))):
+        left, right = rect.remap(*seq.load_stereo(i))
+        res = tr.track(i, int(seq.cam_t_ns[i]), left, right, T_w_c_init=T_w_c0)
+        kf = res.keyframe
+        if kf is None:
+            continue
+        new = np.flatnonzero((kf.point_ids >= 0)
+                             & (mp.first_keyframe(np.maximum(kf.point_ids, 0)) == kf.id))
+        new = new[np.argsort(kf.point_ids[new], kind="stable")]   # creation (= id) order
+        snap = copy.deepcopy(kf)
+        stream.append(KfSnapshot(snap, new, kf.point_ids[new].copy(),
+                                 mp.points(kf.point_ids[new])))
+        lm.process(kf.id)
+    return stream, cam, rect
+
+
+def replay(stream: list[KfSnapshot], policy_name: str, cfg: Config, cam: Any,
+           rect: Any) -> dict[str, Any]:
+    """Insert the recorded keyframes into a fresh map; local mapping with `policy_name`."""
+    from slam.local_mapping import LocalMapper
+    from slam.map import Map
+    from slam.selection import get_policy
+    from slam.uncertainty import PoseGraph
+
+    mp = Map()
+    graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)
+    l_loc, l_f = cfg.local_map_sizes("stereo")
+    lm = LocalMapper(mp, cam, rect.T_B_C0rect, get_policy(policy_name, cfg.selection), graph,
+                     l_loc, l_f, False, 1.2, cfg.run.ba_iterations)
+    sel, ba, n_loc, n_fix, errors = [], [], [], [], []
+    for snap in stream:
+        kf = copy.deepcopy(snap.kf)
+        kf.point_ids[snap.new_idx] = -1
+        mp.add_keyframe(kf)
+        ids = mp.create_points(kf, snap.new_idx, snap.new_pos)
+        if not np.array_equal(ids, snap.new_ids):
+            raise RuntimeError("replay: map point ids diverged from the recording")
+        try:
+            st = lm.process(kf.id)
+        except Exception as e:  # e.g. brute force above its cap: reported, not fatal
+            errors.append(f"kf {kf.id}: {type(e).__name__}: {e}")
+            continue
+        sel.append(st.selection_ms)
+        ba.append(st.ba_ms)
+        n_loc.append(len(st.local))
+        n_fix.append(len(st.fixed))
+    tot = [a + b for a, b in zip(sel, ba, strict=True)]
+    return {"selection_ms": percentiles(sel), "ba_ms": percentiles(ba),
+            "total_ms": percentiles(tot), "mean_local": float(np.mean(n_loc)) if n_loc else 0,
+            "mean_fixed": float(np.mean(n_fix)) if n_fix else 0, "errors": errors[:5],
+            "n_errors": len(errors)}
+
+
+def pose_only_cost(repeats: int = 20) -> dict[str, float]:
+    """ms of one pose-only optimisation (400 stereo points): numpy GN vs GTSAM LM."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    from slam.camera import StereoCamera, se3_exp, se3_inv, transform
+    from slam.pose_opt import optimize_pose
+
+    cam = StereoCamera(436.0, 436.0, 376.0, 240.0, 0.11, 752, 480)
+    rng = np.random.default_rng(0)
+    P_c = np.c_[rng.uniform(-2, 2, 400), rng.uniform(-1.2, 1.2, 400), rng.uniform(1, 8, 400)]
+    T = se3_exp(np.array([0.05, 0.0, 0.02, 0.01, 0.0, 0.0]))
+    P_w = transform(se3_inv(T), P_c)
+    z = cam.project(P_c) + rng.normal(0, 0.5, (400, 3))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        optimize_pose(np.eye(4), P_w, z[:, :2], z[:, 2], np.ones(400), cam)
+    gn = (time.perf_counter() - t0) / repeats * 1e3
+    K = gtsam.Cal3_S2Stereo(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, cam.baseline)
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(np.sqrt(7.815))
+    noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        g = gtsam.NonlinearFactorGraph()
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose3())
+        for j in range(400):
+            g.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(z[j, 0], z[j, 2], z[j, 1]),
+                                              noise, X(0), L(j), K))
+            v.insert(L(j), P_w[j])
+            g.add(gtsam.NonlinearEqualityPoint3(L(j), P_w[j]))
+        gtsam.LevenbergMarquardtOptimizer(g, v, gtsam.LevenbergMarquardtParams()).optimize()
+    gt = (time.perf_counter() - t0) / repeats * 1e3
+    return {"numpy_gn_ms": gn, "gtsam_lm_ms": gt, "gtsam_over_numpy": gt / gn}
+
+
+def _ratio(a: dict, b: dict) -> float | None:
+    ma, mb = a["total_ms"].get("mean"), b["total_ms"].get("mean")
+    return float(ma / mb) if ma and mb else None
+
+
+def run(args: Any) -> dict[str, Any]:
+    """The benchmark (see module doc); `args.quick` = small sizes."""
+    quick = bool(getattr(args, "quick", False))
+    cfg = load_config(None, ["run.n_features=1000"])
+    out: dict[str, Any] = {"load_avg_1m_start": os.getloadavg()[0], "quick": quick}
+    micro, _ = _sequence("euroc-micro")
+    out["tracking"] = {"euroc-micro": tracking_fps(micro, 40 if quick else 95, cfg)}
+    render, rname = _sequence("V102")
+    if rname != "synthetic":
+        out["tracking"][rname] = tracking_fps(render, 100 if quick else 300, cfg)
+    out["pose_only"] = pose_only_cost(5 if quick else 20)
+    src, sname = (render, rname) if rname != "synthetic" else _sequence("V101")
+    frames = 150 if quick else 700
+    if sname == "synthetic":
+        from device.synthetic import SyntheticSequence
+
+        src = SyntheticSequence(60 if quick else 240, seed=3, speed=2.5,
+                                width=376 if quick else 752, height=240 if quick else 480)
+    t0 = time.perf_counter()
+    stream, cam, rect = record_stream(src, cfg, frames)
+    out["stream"] = {"source": sname, "frames": min(frames, len(src.cam_t_ns)),
+                     "keyframes": len(stream), "record_s": time.perf_counter() - t0}
+    pol: dict[str, Any] = {}
+    for name in TABLE_ORDER:
+        if name in LOCAL_POLICIES:
+            pol[name] = replay(stream, name, cfg, cam, rect)
+    out["local_map"] = pol
+    out["ratio_adaptslam_over_drop_oldest"] = _ratio(pol["adaptslam"], pol["drop_oldest"])
+    out["ratio_orbslam3_over_adaptslam"] = _ratio(pol["orbslam3"], pol["adaptslam"])
+    out["load_avg_1m_end"] = os.getloadavg()[0]
+    fps = out["tracking"]["euroc-micro"]["tracking_fps"]
+    r = out["ratio_adaptslam_over_drop_oldest"]
+    out["targets"] = {"stereo_tracking_fps_ge_20": fps >= 20,
+                      "adaptslam_over_drop_oldest_le_1.05": r is not None and r <= 1.05}
+    if not getattr(args, "json", False):
+        _print(out)
+    return out
+
+
+def _print(out: dict[str, Any]) -> None:
+    print(f"load average (1 min): {out['load_avg_1m_start']:.1f} → {out['load_avg_1m_end']:.1f}")
+    for name, t in out["tracking"].items():
+        print(f"tracking {name}: {t['tracking_fps']:.1f} fps (p50 {t['tracking_ms']['p50']:.1f}"
+              f" ms; orb {t['orb_ms_p50']:.1f}, stereo {t['stereo_ms_p50']:.1f}, track "
+              f"{t['track_ms_p50']:.1f}), loop {t['loop_fps']:.1f} fps")
+    p = out["pose_only"]
+    print(f"pose-only: numpy GN {p['numpy_gn_ms']:.2f} ms, GTSAM LM {p['gtsam_lm_ms']:.2f} ms")
+    s = out["stream"]
+    print(f"keyframe stream: {s['source']}, {s['frames']} frames, {s['keyframes']} keyframes")
+    print(f"{'policy':<12} {'selection ms':>16} {'local BA ms':>16} {'total ms':>16}"
+          "  |K_loc| |K_f|")
+    for name, r in out["local_map"].items():
+        def ms(d: dict) -> str:
+            return f"{d.get('mean', float('nan')):7.1f} ± {d.get('std', float('nan')):5.1f}"
+        print(f"{name:<12} {ms(r['selection_ms']):>16} {ms(r['ba_ms']):>16} "
+              f"{ms(r['total_ms']):>16}  {r['mean_local']:5.1f} {r['mean_fixed']:5.1f}")
+    print(f"AdaptSLAM / DropOldest = {out['ratio_adaptslam_over_drop_oldest']}")
+    print(f"ORB-SLAM3 / AdaptSLAM  = {out['ratio_orbslam3_over_adaptslam']}")
