@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import re
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from adaptslam.cli import main as cli_main
 from adaptslam.paths import DataNotFoundError, shared_root
-from traces import load_trace, read_csv, read_ghent, read_mahimahi
+from traces import Trace, load_trace, read_csv, read_ghent, read_mahimahi
 from traces.catalogue import catalogue_path
 from traces.readers import mahimahi_text
 
@@ -141,4 +144,23 @@ def test_cli_convert_atomic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert [p.name for p in tmp_path.iterdir()] == ["foot5.mahi"]
     back = read_mahimahi(out)
     assert abs(back.total_bytes - load_trace("foot5").total_bytes) <= 1500
-    assert catalogue_path("foot5").read_bytes()[:4] != out.read_bytes()[:4]
+    first = out.read_text().split("\n", 1)[0]
+    assert first.isdigit() and int(first) >= 1
+    assert catalogue_path("foot5").stat().st_size == 11788   # the shared file is untouched
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 400), st.sampled_from([0.0, 0.3, 2.0, 9.7, 40.0])),
+                min_size=1, max_size=8))
+def test_mahimahi_round_trip_property(rows: list[tuple[int, float]]) -> None:
+    """Any ms-aligned trace survives convert → read (1 ms bins) within one packet per
+    interval; the last interval may also hold the end-of-period marker (one more packet)."""
+    t = Trace(np.array([d / 1000 for d, _ in rows]), np.array([m * 1e6 for _, m in rows]))
+    with tempfile.TemporaryDirectory() as td:
+        p = Path(td) / "m.txt"
+        p.write_text(mahimahi_text(t))
+        back = read_mahimahi(p, granularity_ms=1)
+    assert back.duration_s == pytest.approx(t.duration_s)
+    for i, (s0, d) in enumerate(zip(t.starts_s, t.durations_s, strict=True)):
+        tol = 1500.01 if i < len(t) - 1 else 3000.01
+        assert abs(back.bytes_between(s0, s0 + d) - t.bytes_between(s0, s0 + d)) <= tol
