@@ -142,6 +142,13 @@ def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
     return out
 
 
+def _mean_of(rows: list[dict[str, Any]], name: str, digits: int) -> str:
+    """Mean of a per-run metric over the complete runs of a cell ('–' if none has it)."""
+    v = [r["metrics"].get(name) for r in rows if r["status"] == "complete"]
+    v = [x for x in v if x is not None]
+    return f"{np.mean(v):.{digits}f}" if v else "–"
+
+
 def _lm_errors(rows: list[dict[str, Any]]) -> str:
     """Local-mapping failures (e.g. BruteForce above its combination cap) summed over runs."""
     v = [r["metrics"].get("summary.local_mapping.errors") for r in rows]
@@ -174,8 +181,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
     head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean [{unit}] " \
-           f"| std | 95% CI | LM errors |"
-    L += [head, "|" + "---|" * 11]
+           f"| std | 95% CI | tracked | KFs | mean K_loc | LM errors |"
+    L += [head, "|" + "---|" * 14]
     defined = [s.policy for s in sweep.expand(trials=1)]
     order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
@@ -192,7 +199,10 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
         d = 1 if unit == "ms" else 4
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
                  f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
-                 f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | {_lm_errors(rs)} |")
+                 f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
+                 f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
+                 f"{_mean_of(rs, 'summary.keyframes', 0)} | "
+                 f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} |")
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok
     if sweep.name == "table1":
@@ -245,9 +255,13 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
         if len(failed) > 15:
             L.append(f"- … and {len(failed) - 15} more")
     secs = [float(r["seconds"]) for r in rows if r.get("seconds") and r["status"] == "complete"]
+    cpu = [float(r["metrics"]["run_cpu_s"]) for r in rows if r["status"] == "complete"
+           and r["metrics"].get("run_cpu_s") is not None]
     if secs:
         L += ["", f"Wall time per complete run: mean {np.mean(secs):.0f} s, max "
-              f"{np.max(secs):.0f} s over {len(secs)} runs."]
+              f"{np.max(secs):.0f} s over {len(secs)} runs" + (
+                  f"; CPU time (device process) mean {np.mean(cpu):.0f} s over {len(cpu)} runs"
+                  if cpu else "") + "."]
     return [*L, ""], results
 
 

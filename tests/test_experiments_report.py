@@ -46,7 +46,7 @@ def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     assert o["ours"] == pytest.approx(1 - 0.30 / 0.35) and o["verdict"] == "direction only"
     assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig5")
     md = Path(res["report"]).read_text()
-    assert "| V101 | stereo | 10 | unlimited | adaptslam | 3 | 0 | 0.3000 | 0.0000 |" in md
+    assert "| V101 | stereo | 10 | unlimited | adaptslam | 3 | 0 | 0.3000 | 0.0000 |" in md, md
     assert "tracking lost" in md and "not run" in md
     assert "V101: not available here" in md or "V101: real" in md or "V101: render" in md
     pngs = sorted(p.name for p in (tmp_path / "paper" / "img").iterdir())
