@@ -157,7 +157,11 @@ class Router:
     def _leaf(self) -> str | None:
         if self.path != "kernel-netem":
             return None
-        limit_pk = max(1000, int((self.s.queue_bytes or 10_000_000) / tc.MTU_FRAME))
+        # netem's limit (packets) covers its delay line AND the droptail queue
+        top = max(float(d.sched.trace.bps.max()) for d in self.dirs) * self.s.share
+        in_flight = top / 8.0 * self.s.delay_ms / 1000.0
+        queue = self.s.queue_bytes or tc.queue_limit_bytes(top, self.s.queue_ms)
+        limit_pk = max(1000, int((in_flight + queue) / tc.MTU_FRAME) + 1)
         loss = f" loss {self.s.loss * 100:.4f}%" if self.s.loss > 0 else ""
         return f"netem delay {self.s.delay_ms:.3f}ms limit {limit_pk}{loss}"
 
