@@ -38,7 +38,11 @@ try:   # numpy's batched LAPACK gufuncs without the Python wrapper overhead (~10
     def chol_batched(P: np.ndarray) -> np.ndarray:
         """Lower Cholesky factors of a stack of SPD matrices (LinAlgError if one is not)."""
         with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
-            L = _ul.cholesky_lo(P, signature="d->d")
+            return chol_batched_raw(P)
+
+    def chol_batched_raw(P: np.ndarray) -> np.ndarray:
+        """chol_batched for callers already inside np.errstate(invalid="ignore")."""
+        L = _ul.cholesky_lo(P, signature="d->d")
         if np.isnan(L[..., -1, -1]).any():
             return np.linalg.cholesky(P)          # raises LinAlgError with numpy's message
         return L
@@ -51,7 +55,7 @@ try:   # numpy's batched LAPACK gufuncs without the Python wrapper overhead (~10
             return np.linalg.inv(M)
         return out
 except (ImportError, AttributeError, TypeError):   # pragma: no cover - other numpy builds
-    chol_batched = np.linalg.cholesky
+    chol_batched = chol_batched_raw = np.linalg.cholesky
     inv_batched = np.linalg.inv
 
 
@@ -80,7 +84,7 @@ def exact_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) ->
     −inf where the candidate has no edge into the free set or anchors (d = 0).
     """
     aS, BSS, s = _gather(Bs, st, a)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
         if s == 0:
             return np.log(w)
         r = np.sqrt(aS)
@@ -96,7 +100,7 @@ def exact_gains(Bs: np.ndarray, st: np.ndarray, a: np.ndarray, w: np.ndarray) ->
         P[:, :s, s] = r
         P[:, s, :s] = r
         P[:, s, s] = aS.sum(axis=1) + 1.0
-        L = chol_batched(P)
+        L = chol_batched_raw(P)
         logdet_M = 2.0 * np.log(L[:, idx, idx]).sum(axis=1)
         last = L[:, s, :s]
         rMr = np.einsum("ij,ij->i", last, last)
