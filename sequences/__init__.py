@@ -1,26 +1,42 @@
 """Sequences: ASL/EuRoC and TUM-VI readers, calibration + rectification, catalogue,
 downloader and the room renderer. Public API: `load_sequence`, `Sequence`, `Trajectory`,
-`StereoCalibration`, `StereoRectification` (see INTERFACES.md)."""
+`StereoCalibration`, `StereoRectification` (see INTERFACES.md).
 
-from sequences.asl import Sequence, read_asl
-from sequences.calibration import ImuNoise, OrbSettings, StereoCalibration, StereoRectification
-from sequences.catalogue import CATALOGUE, CatalogueEntry, get_entry
-from sequences.loader import load_sequence, render_dir
-from sequences.trajectory import Trajectory, read_groundtruth_csv, read_tum
+Names are imported lazily (PEP 562) so `adaptslam --help` does not pay for numpy/yaml.
+"""
 
-__all__ = [
-    "CATALOGUE",
-    "CatalogueEntry",
-    "ImuNoise",
-    "OrbSettings",
-    "Sequence",
-    "StereoCalibration",
-    "StereoRectification",
-    "Trajectory",
-    "get_entry",
-    "load_sequence",
-    "read_asl",
-    "read_groundtruth_csv",
-    "read_tum",
-    "render_dir",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS: dict[str, str] = {
+    "Sequence": "sequences.asl",
+    "read_asl": "sequences.asl",
+    "ImuNoise": "sequences.calibration",
+    "OrbSettings": "sequences.calibration",
+    "StereoCalibration": "sequences.calibration",
+    "StereoRectification": "sequences.calibration",
+    "CATALOGUE": "sequences.catalogue",
+    "CatalogueEntry": "sequences.catalogue",
+    "get_entry": "sequences.catalogue",
+    "load_sequence": "sequences.loader",
+    "render_dir": "sequences.loader",
+    "Trajectory": "sequences.trajectory",
+    "read_groundtruth_csv": "sequences.trajectory",
+    "read_tum": "sequences.trajectory",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'sequences' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
