@@ -160,6 +160,10 @@ def test_undecodable_and_wrong_size_images(tmp_path: Path) -> None:
     seq.left_path(1).write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     with pytest.raises(ValueError, match=rf"{seq.left_path(1)}: cannot decode image"):
         seq.load_stereo(1)
+    truncated = seq.left_path(3).read_bytes()
+    seq.left_path(3).write_bytes(truncated[: len(truncated) // 2])   # half-written file
+    with pytest.raises(ValueError, match=rf"{seq.left_path(3)}: cannot decode image"):
+        seq.load_stereo(3)
     cv2.imwrite(str(seq.right_path(2)), np.zeros((240, 376), np.uint8))
     with pytest.raises(ValueError, match=r"image is 376x240, calibration says 752x480"):
         seq.load_stereo(2)
