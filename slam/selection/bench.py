@@ -10,7 +10,9 @@ the snapshots):
 - ms per select_local of every policy (bruteforce only where under its combination cap);
 - reuse vs direct: the whole Alg. 2 with Alg. 3 (exact) vs with direct Cholesky evaluation
   of every candidate (same beam, same choices), its speed-up, and the largest difference of
-  any evaluated gain (reuse_max_abs_err) and of the paper's approximate (15)/(16) form;
+  any evaluated gain (reuse_max_abs_err) and of the paper's approximate (15)/(16) form; also
+  a "batched direct" reference (every Ĩ(Λ ∪ {n}) built and factored in one numpy call, no
+  reuse) to separate the gain of Alg. 3 from that of vectorisation;
 - uncertainty gaps: on instances small enough for brute force, (Unc_policy − Unc_bf)/|Unc_bf|
   for Problem 3 (K_loc with k anchored) and Problem 1 (K_loc and K_fixed jointly);
 - upload (Problem 2): ms per select_upload and the global-map uncertainty gap to brute force.
@@ -170,6 +172,8 @@ def run(args: Any) -> dict[str, Any]:
             refused = False
             c_ex: list[float] = []
             c_di: list[float] = []
+            t_bd: list[float] = []
+            c_bd: list[float] = []
             for pos in snaps:
                 g, k = graphs[pos], ids[pos]
                 cands, pool = ids[pos - rho: pos], ids[: pos - rho]
@@ -196,6 +200,12 @@ def run(args: Any) -> dict[str, Any]:
                                                                      mode="off"),
                                     2 if quick else 3)
                 c_di.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
+                tb, r_bd = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n,
+                                                                     mode="batched-direct"),
+                                    2 * repeats)
+                t_bd.append(tb)
+                c_bd.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
+                same &= abs(r_ex.logdet - r_bd.logdet) <= 1e-9
                 t_ex.append(te)
                 t_di.append(td)
                 same &= abs(r_ex.logdet - r_di.logdet) <= 1e-9
@@ -208,6 +218,8 @@ def run(args: Any) -> dict[str, Any]:
                                            for p, v in cpu.items() if v}
             row["alg2_cpu_ms_reuse"] = round(statistics.median(c_ex), 3)
             row["alg2_cpu_ms_direct"] = round(statistics.median(c_di), 3)
+            row["alg2_ms_batched_direct"] = round(statistics.median(t_bd), 3)
+            row["alg2_cpu_ms_batched_direct"] = round(statistics.median(c_bd), 3)
             row["reuse_speedup_cpu"] = round(statistics.median(c_di)
                                              / statistics.median(c_ex), 2)
             row["bruteforce"] = "ran" if ms["bruteforce"] else "refused (over 50000 combinations)"
@@ -388,12 +400,13 @@ def format_table(res: dict[str, Any]) -> str:
                      f"{r['alg2_ms_direct']:>8.2f} {r['reuse_speedup']:>7.1f} "
                      f"{r['reuse_max_abs_err']:>9.1e} {r['approx_max_abs_err']:>10.2e}")
     lines += ["", "CPU ms (process time, same protocol): adaptslam select_local | Alg. 2 reuse"
-              " | Alg. 2 direct | speed-up"]
+              " | Alg. 2 direct | speed-up | Alg. 2 batched direct (wall ms)"]
     for r in res["grid"]:
         lines.append(f"  rho={r['rho']:>3} l_loc={r['l_loc']:>2}: "
                      f"{r['cpu_ms_per_selection'].get('adaptslam', float('nan')):8.2f} | "
                      f"{r['alg2_cpu_ms_reuse']:8.2f} | {r['alg2_cpu_ms_direct']:8.2f} | "
-                     f"{r['reuse_speedup_cpu']:5.1f}x")
+                     f"{r['reuse_speedup_cpu']:5.1f}x | {r['alg2_cpu_ms_batched_direct']:8.2f} "
+                     f"({r['alg2_ms_batched_direct']:.2f})")
     lines += ["", "mean Unc (scalar −log det L̃, lower is better) per case:"]
     for r in res["grid"]:
         u = ", ".join(f"{p}={v:.2f}" for p, v in r["mean_unc"].items())

@@ -26,6 +26,7 @@ import numpy as np
 
 from slam.selection.reuse import (
     approx_gains,
+    batched_direct_gains,
     chol_batched,
     direct_gains,
     exact_gains,
@@ -58,10 +59,12 @@ class GrowResult:
     stats: dict = field(default_factory=dict)
 
 
-def _gains(mode: ReuseMode, W: np.ndarray, wa: np.ndarray, beam: _Beam,
+def _gains(mode: str, W: np.ndarray, wa: np.ndarray, beam: _Beam,
            st: np.ndarray, cand: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
     if mode == "off":
         return direct_gains(W, wa, list(beam.F), beam.lds.tolist(), st, cand)
+    if mode == "batched-direct":      # benchmark reference only
+        return batched_direct_gains(W, wa, beam.F, beam.lds, st, cand)
     fn = exact_gains if mode == "exact" else approx_gains
     return fn(beam.Bs, st, a, w)
 
@@ -99,7 +102,8 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     `base_matrix` replaces the base block Ĩ(base) (e.g. a Schur complement onto the base nodes
     that touch candidates, with `logdet_offset` the log det of the eliminated block, so the
     reported log det is still that of the full matrix); `beam_base_size` is the base size used
-    by the l_thr rule (default n_base). Not combinable with mode "off"."""
+    by the l_thr rule (default n_base). Not combinable with mode "off". Mode "batched-direct"
+    (benchmark reference) builds and factors every Ĩ(Λ ∪ {n}) in one batched call."""
     U = W.shape[0]
     C = U - n_base
     budgeted = costs is not None
@@ -181,7 +185,8 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
         masks = beam.masks[par] | Wc[cand[pk]]
         masks[np.arange(pk.size), cc[pk]] = False
         masks[np.arange(pk.size)[:, None], frees[:, n_base:] - n_base] = False
-        Bs = (np.zeros((pk.size, 0, 0)) if last
+        Bs = (np.zeros((pk.size, 0, 0))
+              if last or (mode in ("off", "batched-direct") and not check)
               else _child_inverses(W, wa, beam.Bs[par], frees, a[pk], w[pk],
                                    rebuild=base_matrix is None))
         beam = _Beam(F=frees, Bs=Bs,

@@ -165,6 +165,26 @@ def direct_gains(W: np.ndarray, wa: np.ndarray, frees: list[np.ndarray], logdets
     return out
 
 
+def batched_direct_gains(W: np.ndarray, wa: np.ndarray, F: np.ndarray, lds: np.ndarray,
+                         st: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Direct form without Python loops (benchmark reference): every Ĩ(Λ ∪ {n}) is built and
+    Cholesky-factored in one batched call. F: (n_states, m) free sets, lds: their log dets."""
+    U = W.shape[0]
+    idx = np.concatenate([F[st], cand[:, None]], axis=1)             # (N, m+1)
+    Wb = W.ravel().take((idx * U)[:, :, None] + idx[:, None, :])
+    M = np.negative(Wb, out=Wb)
+    d = np.arange(idx.shape[1])
+    M[:, d, d] = wa[idx] - M.sum(axis=2)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
+        try:
+            L = _ul.cholesky_lo(M, signature="d->d")                 # NaN rows: not PD
+        except NameError:                                            # pragma: no cover
+            L = np.linalg.cholesky(M)
+        out = 2.0 * np.log(L[:, d, d]).sum(axis=1) - lds[st]
+    out[~np.isfinite(out)] = -np.inf
+    return out
+
+
 def grow_inverse(B: np.ndarray, a: np.ndarray, w: float) -> np.ndarray:
     """Inverse of Ĩ(Λ ∪ {n}) from B = Ĩ(Λ)⁻¹ (Woodbury on supp(a), then bordering), O(m²s).
     The new node is the last row/column."""
