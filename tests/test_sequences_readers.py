@@ -202,3 +202,15 @@ def test_truncated_or_bad_csv_line(tmp_path: Path, rel: str, edit, pattern: str)
 def test_unknown_name_says_how_to_get_it() -> None:
     with pytest.raises(DataNotFoundError, match="neither a catalogue name"):
         load_sequence("no-such-sequence")
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
+    from adaptslam.cli import main
+
+    root = _mini_copy(tmp_path)
+    assert main(["sequences", "info", str(root), "--json"]) == 0
+    shutil.rmtree(root / "mav0" / "cam1")
+    capsys.readouterr()
+    assert main(["sequences", "info", str(root)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("adaptslam sequences: error:") and "cam1" in err
