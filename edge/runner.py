@@ -2,7 +2,7 @@
 
 Zenoh subscriber callbacks only enqueue (bounded queue; overflow is counted); one worker thread
 runs `EdgeService.handle` and `tick` every `tick_s`. `control/edge/stats` (queryable on the
-management session, or the data session without one) replies with the counters as msgpack.
+data session and, if configured, the management session) replies with the counters as msgpack.
 """
 
 from __future__ import annotations
@@ -85,7 +85,9 @@ def run_edge(cfg: RunnerConfig, stop: threading.Event | None = None) -> dict[str
         snap["inbox"] = inbox.qsize()
         query.reply(keys.EDGE_STATS, msgpack.packb(snap, use_bin_type=True))
 
-    queryable = (mgmt or data).declare_queryable(keys.EDGE_STATS, on_query)
+    # stats on both sessions: the management network (collector) and the data path (devices)
+    queryables = [sess.declare_queryable(keys.EDGE_STATS, on_query)
+                  for sess in (data, mgmt) if sess is not None]
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
@@ -104,7 +106,8 @@ def run_edge(cfg: RunnerConfig, stop: threading.Event | None = None) -> dict[str
                 service.tick()
                 next_tick = time.monotonic() + cfg.tick_s
     finally:
-        queryable.undeclare()
+        for q in queryables:
+            q.undeclare()
         zep.close()
         if store is not None:
             store.close()

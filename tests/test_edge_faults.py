@@ -202,8 +202,16 @@ def test_10000_malformed_messages(edge) -> None:
 
 
 def test_silent_device_is_freed(edge) -> None:
+    """Also checks the edge's telemetry on its management session (separate endpoint)."""
+    from wire.schemas import decode_telemetry
+
     port, start = edge
-    start("--device-timeout", "2")
+    mport = free_port()
+    start("--device-timeout", "2", "--mgmt-listen", f"tcp/127.0.0.1:{mport}")
+    mgmt = open_session([], [f"tcp/127.0.0.1:{mport}"])
+    tel: list = []
+    sub = mgmt.declare_subscriber("telemetry/edge/**",
+                                  lambda s: tel.append(decode_telemetry(s.payload.to_bytes())))
     dev = Device(port, "gone")
     dev.run(micro_keyframes()[:3])
     assert dev.wait_all_acked(3, 10.0)
@@ -217,6 +225,10 @@ def test_silent_device_is_freed(edge) -> None:
     print(f"\nfault (d): device freed after {time.monotonic() - t0:.1f} s of silence "
           f"(timeout 2 s)")
     assert st["devices_freed"] == 1 and "gone" not in st["devices"]
+    kinds = {(t.device_id, t.kind, t.payload.get("event") or t.payload.get("what")) for t in tel}
+    assert ("gone", "kf_event", "received") in kinds and ("gone", "fault", "device_freed") in kinds
+    sub.undeclare()
+    mgmt.close()
     dev.session.close()
 
 
