@@ -68,12 +68,13 @@ services:
       device_net: {ipv4_address: "${ADAPTSLAM_NET_PREFIX:-172.29}.1.2"}
       edge_net: {ipv4_address: "${ADAPTSLAM_NET_PREFIX:-172.29}.2.2"}
       mgmt: {ipv4_address: "${ADAPTSLAM_NET_PREFIX:-172.29}.3.2"}
-    # the interface names are only known inside the container (entrypoint.sh exports them)
+    # the interface names are only known inside the container (entrypoint.sh exports them);
+    # netem_shim.py = `adaptslam` that leaves the (read-only) forwarding sysctls alone if set
     command:
       - sh
       - -c
       - >-
-        exec adaptslam netem run --up ${ADAPTSLAM_TRACE:-foot1} --down ${ADAPTSLAM_TRACE:-foot1}
+        exec python /usr/local/lib/adaptslam/netem_shim.py netem run --up ${ADAPTSLAM_TRACE:-foot1} --down ${ADAPTSLAM_TRACE:-foot1}
         --dev-if $$ADAPTSLAM_IF_DEVICE_NET --edge-if $$ADAPTSLAM_IF_EDGE_NET
         --link-scale ${ADAPTSLAM_LINK_SCALE:-0.01} --time-scale ${ADAPTSLAM_TIME_SCALE:-1}
         --delay-ms ${ADAPTSLAM_DELAY_MS:-20}

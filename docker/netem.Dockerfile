@@ -33,6 +33,7 @@ RUN env -i PATH=/opt/venv/bin:/usr/bin:/bin HOME=/root /opt/venv/bin/pip install
       --no-index --no-cache-dir --disable-pip-version-check --no-deps /tmp/dist/*.whl && \
     rm -rf /tmp/dist && /opt/venv/bin/adaptslam --help >/dev/null
 COPY entrypoint.sh healthcheck.sh /usr/local/bin/
+COPY netem_shim.py /usr/local/lib/adaptslam/
 ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     ADAPTSLAM_SHARED=/shared ADAPTSLAM_CACHE=/cache ADAPTSLAM_RESULTS=/results

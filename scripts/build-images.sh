@@ -44,7 +44,7 @@ src_hash=$(src_files | xargs sha256sum | sha256sum | cut -c1-16)
 image_tag() {  # image_tag NAME -> adaptslam-NAME:<hash>
   local name=$1 h
   h=$( { echo "$base $src_hash nfq=$nfq_version"; cat "docker/$name.Dockerfile" \
-        "docker/requirements/${REQS[$name]}.txt" requirements.lock docker/entrypoint.sh docker/healthcheck.sh; } |
+        "docker/requirements/${REQS[$name]}.txt" requirements.lock docker/entrypoint.sh docker/healthcheck.sh docker/netem_shim.py; } |
       sha256sum | cut -c1-12)
   echo "adaptslam-$name:$h"
 }
@@ -98,7 +98,7 @@ stage_context() {  # stage_context NAME -> $work/ctx-NAME with Dockerfile, wheel
   local n=$1 ctx="$work/ctx-$1" set=${REQS[$1]}
   rm -rf "$ctx"; mkdir -p "$ctx/wheels" "$ctx/dist" "$ctx/sdist"
   cp "docker/$n.Dockerfile" "$ctx/Dockerfile"
-  cp docker/entrypoint.sh docker/healthcheck.sh "$ctx/"
+  cp docker/entrypoint.sh docker/healthcheck.sh docker/netem_shim.py "$ctx/"
   cp "docker/requirements/$set.txt" "$ctx/wheels/requirements.txt"
   cp -l "$wheelhouse/$set"/*.whl "$ctx/wheels/" 2>/dev/null || cp "$wheelhouse/$set"/*.whl "$ctx/wheels/"
   cp "$dist"/*.whl "$ctx/dist/"
