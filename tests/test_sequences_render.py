@@ -35,23 +35,26 @@ def _png(img: np.ndarray) -> bytes:
 
 def test_render_is_deterministic_cached_and_readable(v102: Renderer, tmp_path: Path) -> None:
     out = tmp_path / "V102"
-    s = render_sequence("V102", frames=2, start=START, seed=0, out=out, workers=2, progress=False)
+    # frames START+1, START+2, rendered in worker processes from a separately built scene,
+    # equal frames 1, 2 of the fixture's window [START, START+3): same seed → same bytes
+    s = render_sequence("V102", frames=2, start=START + 1, seed=0, out=out, workers=2,
+                        progress=False)
     assert not s["cached"] and s["frames"] == 2
     seq = load_sequence(str(out))
     assert seq.kind == "render" and len(seq) == 2 and seq.name == "V102"
-    for i in range(2):   # separate process + separately built scene → identical bytes
-        left, right, _, _ = v102.render(i)
+    for i in range(2):
+        left, right, _, _ = v102.render(i + 1)
         assert seq.left_path(i).read_bytes() == _png(left)
         assert seq.right_path(i).read_bytes() == _png(right)
         np.testing.assert_array_equal(seq.load_stereo(i)[0], left)
-    np.testing.assert_array_equal(seq.cam_t_ns, v102.t_ns[:2])
+    np.testing.assert_array_equal(seq.cam_t_ns, v102.t_ns[1:3])
     assert seq.groundtruth is not None and seq.groundtruth.covers(seq.cam_t_ns).all()
     assert seq.imu_t_ns[0] <= seq.cam_t_ns[0] and seq.imu_t_ns[-1] >= seq.cam_t_ns[-1]
     real_imu = (shared_root() / "datasets/imu/euroc/V102_imu.txt").read_text()
     rendered_imu = (out / "mav0/imu0/data.csv").read_text().splitlines()
     assert all(line in real_imu for line in rendered_imu[1:6])   # real rows, verbatim
     np.testing.assert_allclose(seq.calib.K0, v102.calib.K0)
-    again = render_sequence("V102", frames=2, start=START, seed=0, out=out, progress=False)
+    again = render_sequence("V102", frames=2, start=START + 1, seed=0, out=out, progress=False)
     assert again["cached"]
     # another seed gives another scene (box layout and, from the same generator, textures)
     s = v102.scene

@@ -119,7 +119,10 @@ class Renderer:
     def render(self, i: int, with_geometry: bool = False
                ) -> tuple[np.ndarray, np.ndarray, ViewGeometry | None, ViewGeometry | None]:
         """Raw (distorted) left and right uint8 images of frame i (+ per-pixel geometry)."""
-        noise = 2 * i + self.seed
+        # sensor-noise field chosen from (seed, timestamp): a frame's bytes do not depend on
+        # which --start/--frames window it was rendered in
+        key = hashlib.sha256(f"{self.seed}:{int(self.t_ns[i])}".encode()).digest()
+        noise = 2 * int.from_bytes(key[:4], "little")
         left, g0 = render_view(self.scene, self.cam0, self.T_W_C0[i], noise, NOISE_SIGMA,
                                with_geometry)
         right, g1 = render_view(self.scene, self.cam1, self.T_W_C1[i], noise + 1, NOISE_SIGMA,
