@@ -98,34 +98,35 @@ def radius_pairs(points_xy: np.ndarray, query_xy: np.ndarray, radius: np.ndarray
                  cell: float) -> tuple[np.ndarray, np.ndarray]:
     """All (query i, point j) with |query_i − point_j| ≤ radius_i, via a uniform grid.
 
-    `cell` must be ≥ max(radius). Returns (qi, pj) int arrays. Vectorised: 9 cell lookups.
+    `cell` must be ≥ max(radius). The grid has cells of 2·cell, so a query's disc lies in
+    the 2×2 block of cells nearest to it: 4 vectorised lookups. Returns (qi, pj) int arrays.
     """
     if len(points_xy) == 0 or len(query_xy) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cell = max(float(cell), 1e-3)
+    size = 2.0 * max(float(cell), 1e-3)
     off = 2
-    pg = np.floor(points_xy / cell).astype(np.int64) + off
-    qg = np.floor(query_xy / cell).astype(np.int64) + off
+    pg = np.floor(points_xy / size).astype(np.int64) + off
+    qf = query_xy / size
+    qg = np.floor(qf).astype(np.int64) + off
+    side = np.where(qf - np.floor(qf) < 0.5, -1, 1)         # nearer neighbour per axis
     ncols = int(max(pg[:, 0].max(), qg[:, 0].max())) + 3
     pkey = pg[:, 1] * ncols + pg[:, 0]
     order = np.argsort(pkey, kind="stable")
     skey = pkey[order]
     qis, pjs = [], []
     ar = np.arange(len(query_xy))
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            k = (qg[:, 1] + dy) * ncols + (qg[:, 0] + dx)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            k = (qg[:, 1] + dy * side[:, 1]) * ncols + (qg[:, 0] + dx * side[:, 0])
             lo = np.searchsorted(skey, k, "left")
             hi = np.searchsorted(skey, k, "right")
             cnt = hi - lo
             tot = int(cnt.sum())
             if tot == 0:
                 continue
-            qi = np.repeat(ar, cnt)
+            qis.append(np.repeat(ar, cnt))
             start = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
-            pj = order[start + np.arange(tot)]
-            qis.append(qi)
-            pjs.append(pj)
+            pjs.append(order[start + np.arange(tot)])
     if not qis:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     qi = np.concatenate(qis)

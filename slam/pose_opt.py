@@ -73,24 +73,25 @@ def optimize_pose(T_c_w: np.ndarray, P_w: np.ndarray, uv: np.ndarray, u_r: np.nd
                 e = np.sqrt(c2)
                 w = np.where(e <= delta, w, w * delta / np.maximum(e, 1e-12))
             x, y, z = P_c[:, 0], P_c[:, 1], np.maximum(P_c[:, 2], 1e-6)
-            iz, iz2 = 1.0 / z, 1.0 / z**2
+            iz = 1.0 / z
             n = len(x)
-            Jp = np.zeros((n, 3, 3))           # d π / d P_c
-            Jp[:, 0, 0] = cam.fx * iz
-            Jp[:, 0, 2] = -cam.fx * x * iz2
-            Jp[:, 1, 1] = cam.fy * iz
-            Jp[:, 1, 2] = -cam.fy * y * iz2
-            Jp[:, 2, 0] = cam.fx * iz
-            Jp[:, 2, 2] = -(cam.fx * x - cam.bf) * iz2
-            Jp[~stereo[inl], 2, :] = 0.0
-            Jd = np.zeros((n, 3, 6))           # d P_c / d δ = [I, −[P_c]×]
-            Jd[:, 0, 0] = Jd[:, 1, 1] = Jd[:, 2, 2] = 1.0
-            Jd[:, 0, 4], Jd[:, 0, 5] = z, -y
-            Jd[:, 1, 3], Jd[:, 1, 5] = -z, x
-            Jd[:, 2, 3], Jd[:, 2, 4] = y, -x
-            J = Jp @ Jd                        # (n,3,6) of π; residual Jacobian is −J
-            H = np.einsum("nki,n,nkj->ij", J, w, J)
-            g = np.einsum("nki,n,nk->i", J, w, r)
+            # J = dπ/dP_c · dP_c/dδ with dP_c/dδ = [I, −[P_c]×], written out (rows u, v, u_r)
+            J = np.empty((n, 3, 6))
+            fx_z, fy_z = cam.fx * iz, cam.fy * iz
+            a = -cam.fx * x * iz * iz            # du/dz
+            b = -cam.fy * y * iz * iz            # dv/dz
+            c = -(cam.fx * x - cam.bf) * iz * iz  # du_r/dz
+            J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = fx_z, 0.0, a
+            J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = a * y, fx_z * z - a * x, -fx_z * y
+            J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = 0.0, fy_z, b
+            J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = -fy_z * z + b * y, -b * x, fy_z * x
+            J[:, 2, 0], J[:, 2, 1], J[:, 2, 2] = fx_z, 0.0, c
+            J[:, 2, 3], J[:, 2, 4], J[:, 2, 5] = c * y, fx_z * z - c * x, -fx_z * y
+            J[~stereo[inl], 2, :] = 0.0
+            Jf = J.reshape(-1, 6)
+            wf = np.repeat(w, 3)
+            H = (Jf * wf[:, None]).T @ Jf
+            g = Jf.T @ (wf * r.reshape(-1))
             H[np.diag_indices(6)] += 1e-9
             try:
                 dx = np.linalg.solve(H, g)
