@@ -112,9 +112,7 @@ class Router:
         self.batch: tc.TcBatch | None = None
         self.stage: subprocess.Popen | None = None
         self.cmds: queue.Queue[dict[str, Any]] = queue.Queue()
-        self.session: Any = None
-        self.sink: Any = None
-        self._decls: list[Any] = []
+        self.mgmt: Any = None   # netem.control.ManagementPlane when a mgmt endpoint is given
         self._fwd_before: dict[str, bool] = {}
         self._log_f: Any = None
         self.faults = 0
@@ -148,7 +146,14 @@ class Router:
             self._start_delay_stage()
         for dev in (s.dev_if, s.edge_if):
             self._fwd_before[dev] = tc.get_forwarding(dev)
-            tc.set_forwarding(dev, True)
+            if not self._fwd_before[dev]:
+                try:
+                    tc.set_forwarding(dev, True)
+                except OSError as e:
+                    raise ValueError(
+                        f"cannot enable IPv4 forwarding on {dev} ({e}); in a container start "
+                        "it with sysctl net.ipv4.ip_forward=1 (docker --sysctl / compose "
+                        "sysctls)") from None
         self._open_zenoh()
         self._emit("counter", {"name": "path", "value": self.path})
         if not s.start_paused:
@@ -210,35 +215,11 @@ class Router:
     # ------------------------------------------------------------------ zenoh
     def _open_zenoh(self) -> None:
         s = self.s
-        if not (s.mgmt_listen or s.mgmt_connect):
-            return
-        import msgpack
+        if s.mgmt_listen or s.mgmt_connect:
+            from netem.control import ManagementPlane
 
-        from wire import keys
-        from wire.session import open_session
-        from wire.telemetry import ZenohTelemetrySink
-
-        self.session = open_session(s.mgmt_listen, s.mgmt_connect)
-        self.sink = ZenohTelemetrySink(self.session, "netem", s.device_id)
-
-        def on_capacity(q: Any) -> None:
-            q.reply(q.key_expr, msgpack.packb(self.capacity_state()))
-
-        def on_cmd(q: Any) -> None:
-            try:
-                cmd = msgpack.unpackb(q.payload.to_bytes()) if q.payload is not None else {}
-                if not isinstance(cmd, dict) or cmd.get("cmd") not in ("start", "stop", "seek"):
-                    raise ValueError(f"bad command {cmd!r}")
-                if cmd["cmd"] == "seek":
-                    float(cmd["t_s"])
-                self.cmds.put(cmd)
-                q.reply(q.key_expr, msgpack.packb({"ok": True, **self.capacity_state()}))
-            except (ValueError, KeyError, TypeError) as e:
-                self.faults += 1
-                q.reply(q.key_expr, msgpack.packb({"ok": False, "error": str(e)}))
-
-        self._decls = [self.session.declare_queryable(keys.NETEM_CAPACITY, on_capacity),
-                       self.session.declare_queryable(keys.control("netem", "cmd"), on_cmd)]
+            self.mgmt = ManagementPlane(s.mgmt_listen, s.mgmt_connect, s.device_id,
+                                        self.capacity_state, self.cmds.put)
 
     def capacity_state(self) -> dict[str, Any]:
         """What the capacity queryable answers (raw trace capacity before the share)."""
@@ -253,9 +234,9 @@ class Router:
         }
 
     def _emit(self, kind: str, payload: dict[str, Any]) -> None:
-        if self.sink is not None:
+        if self.mgmt is not None:
             try:
-                self.sink.emit(kind, self.clock.now(time.monotonic()), payload)
+                self.mgmt.emit(kind, self.clock.now(time.monotonic()), payload)
             except Exception as e:  # telemetry must never stop the shaping
                 self.faults += 1
                 self.log(f"telemetry {kind} failed: {e}")
@@ -423,7 +404,8 @@ class Router:
                 try:
                     tc.offloads_off(d.dev)
                     self._install_shapers()
-                    tc.set_forwarding(d.dev, True)
+                    with contextlib.suppress(OSError):
+                        tc.set_forwarding(d.dev, True)
                     reinstalled = True
                 except RuntimeError as e:
                     self._fault(f"re-install on {d.dev} failed: {e}")
@@ -436,10 +418,23 @@ class Router:
 
     # ------------------------------------------------------------------ teardown
     def teardown(self, failed: bool = False) -> None:
-        """Remove rules before stopping the stage; remove shapers. After a failure forwarding
-        stays OFF (fail closed: no unemulated traffic passes)."""
+        """Normal end: remove the NFQUEUE rules before stopping the stage, remove the chain,
+        restore forwarding. After a failure: forwarding OFF first (fail closed: no unemulated
+        traffic passes); where that is impossible (read-only /proc/sys in a container) the
+        NFQUEUE rules stay, and with no listener they drop everything."""
+        keep_rules = False
+        if failed:
+            for dev in self._fwd_before:
+                try:
+                    tc.set_forwarding(dev, False)
+                except OSError:
+                    keep_rules = True
+            if keep_rules:
+                self.log("cannot disable forwarding: leaving the NFQUEUE rules in place "
+                         "(no listener: all forwarded traffic is dropped)")
         if self.stage is not None:
-            nfq.remove_queue_rules()
+            if not keep_rules:
+                nfq.remove_queue_rules()
             if self.stage.poll() is None:
                 self.stage.terminate()
                 try:
@@ -448,21 +443,20 @@ class Router:
                         self.log(f"delay stage: {out.strip().splitlines()[-1]}")
                 except subprocess.TimeoutExpired:
                     self.stage.kill()
-        if self.stage is not None or self.s.loss > 0:
+        if (self.stage is not None or self.s.loss > 0) and not keep_rules:
             nfq.remove_chain()
-        for dev, before in self._fwd_before.items():
-            with contextlib.suppress(OSError):
-                tc.set_forwarding(dev, False if failed else before)
+        if not failed:
+            for dev, before in self._fwd_before.items():
+                if not before:
+                    with contextlib.suppress(OSError):
+                        tc.set_forwarding(dev, False)
         for d in self.dirs:
             tc.remove_shaper(d.dev)
         if self.batch is not None:
             self.batch.close()
-        for q in self._decls:
-            q.undeclare()
-        if self.sink is not None:
-            self.sink.close()
-        if self.session is not None:
-            self.session.close()
+        if self.mgmt is not None:
+            self.faults += self.mgmt.bad_commands
+            self.mgmt.close()
         if self._log_f is not None:
             self._log_f.close()
 

@@ -184,7 +184,7 @@ def test_zenoh_block_bytes_cross_the_router(topo: Topology, tmp_path: Path) -> N
     router's egress counters carry the application's bytes (+ TCP/IP/Ethernet headers)."""
     from netem.fidelity import measure_zenoh
 
-    res = measure_zenoh(topo, str(csv_trace(tmp_path, [(0, 4.0)])), 1.0, 5.0, 4.0, 20_000,
+    res = measure_zenoh(topo, str(csv_trace(tmp_path, [(0, 4.0)])), 1.0, 5.0, 6.0, 10_000,
                         tmp_path)
     assert "zenoh_error" not in res, res
     assert res["zenoh_lost"] == 0 and res["zenoh_in_order"]

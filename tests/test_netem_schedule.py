@@ -111,3 +111,14 @@ def test_evaluate_intervals() -> None:
     assert ev["outage_bytes_leaked"] == 3000
     assert ev["utilisation"] == pytest.approx(2.99e6 / 3e6)
     assert evaluate_intervals(recs, tr, 1.0, 100.5, 103.0)["intervals"] == 1
+
+
+def test_control_commands_validated() -> None:
+    from netem.control import check_command
+
+    assert check_command({"cmd": "seek", "t_s": 3.5})["t_s"] == 3.5
+    assert check_command({"cmd": "stop"}) == {"cmd": "stop"}
+    for bad in (None, {"cmd": "jump"}, {"cmd": "seek"}, {"cmd": "seek", "t_s": -1},
+                {"cmd": "seek", "t_s": True}, ["start"]):
+        with pytest.raises(ValueError):
+            check_command(bad)
