@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -143,11 +144,20 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
     """Render (or reuse a cached render of) `name`; returns a summary dict with 'line'."""
     import cv2
 
+    # OpenCV's thread pool does not survive fork(): keep cv2 single-threaded while rendering
+    # (each worker process is one core's worth of rendering anyway); restore afterwards.
+    prev_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _render(name, frames, start, seed, out, workers, force, progress)
+    finally:
+        cv2.setNumThreads(prev_threads)
+
+
+def _render(name: str, frames: int | None, start: int, seed: int, out: Path | None,
+            workers: int | None, force: bool, progress: bool) -> dict[str, Any]:
     shared = shared_root()
     t_setup = time.perf_counter()
-    # OpenCV's thread pool does not survive fork(): keep cv2 single-threaded in this process
-    # (each worker process is one core's worth of rendering anyway).
-    cv2.setNumThreads(1)
     plan = plan_render(name, seed, shared, start=start, frames=frames)
     out = Path(out) if out is not None else render_dir(
         plan.entry.name, seed, None if frames is None else frames, start)
@@ -170,7 +180,9 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
     if tmp.exists():
         shutil.rmtree(tmp)
     workers = max(1, workers or os.cpu_count() or 1)
-    prev_term = signal.signal(signal.SIGTERM, _raise_exit)   # so `finally` cleans up on kill
+    main_thread = threading.current_thread() is threading.main_thread()
+    # so `finally` cleans up when killed (signal handlers can only be set in the main thread)
+    prev_term = signal.signal(signal.SIGTERM, _raise_exit) if main_thread else None
     try:
         rows = _write_static(r, tmp, shared)
         setup_s = time.perf_counter() - t_setup
@@ -211,7 +223,8 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
         else:
             os.replace(tmp, out)
     finally:
-        signal.signal(signal.SIGTERM, prev_term)
+        if main_thread:
+            signal.signal(signal.SIGTERM, prev_term)
         _STATE.clear()
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
