@@ -138,7 +138,8 @@ def test_survives_interface_down_and_fails_closed_when_stage_dies(topo: Topology
     d = probe(topo.sender, "udp-probe", "--dst", RECEIVER_IP, "--port", "5202", "--count", "5")
     _finish(echo)
     assert len(d["one_way_up_ms"]) >= 4
-    assert all(14.0 <= x <= 25.0 for x in d["one_way_up_ms"])   # still delayed and shaped
+    ow = sorted(d["one_way_up_ms"])
+    assert ow[0] >= 14.9 and ow[len(ow) // 2] <= 17.0   # still delayed (never less than set)
     # kill the delay stage: the router must fail loudly and stop forwarding
     ps = subprocess.run(["pgrep", "-f", "-P", str(_child_pid(r)), "netem.delay"],
                         capture_output=True, text=True).stdout.split()
