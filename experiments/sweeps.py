@@ -13,10 +13,14 @@ Which policy the sweep varies (`role`):
           ORB-SLAM3's default (paper §VIII-A "global map construction").
   both    the policy does both (paper §VIII-B, real network traces).
 
-Bandwidths (fig5) are the link's raw capacity in Mbit/s; SLAM may use `share` of it
-(`link.share`, DESIGN §5): our keyframe messages are ~50 KB (features, not images), so at the
-documented share 0.01 the budget D = capacity × window × share binds at the paper's 80/40
-Mbit/s the way the paper's larger keyframes did. "Unlimited" is a constant 10^6 Mbit/s link.
+Bandwidths (fig5) and traces (fig6) are the link's raw capacity in Mbit/s; SLAM may use
+`share` of it (`link.share`, DESIGN §5). Our keyframe messages are ~38 KB (features, not
+images) and the device inserts ~0.77 keyframes/s on V102 (64 in 83.5 s, measured), an upload
+demand of ≈0.235 Mbit/s; the paper's keyframes are far larger. BANDWIDTH_SHARE = 0.0015 puts
+that demand at the paper's 160 Mbit/s (≈ unconstrained), half of it at 80, a quarter at 40,
+an eighth at 20 — the regime of the paper's Fig. 5 — and the 4G pedestrian traces (30–42
+Mbit/s mean) at ~20–27 % of it. Where the link is unlimited (fig2/3/4) the share does not
+matter (DEFAULT_SHARE 0.01 = the config default). "Unlimited" = a constant 10^6 Mbit/s link.
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from typing import Literal
 
 KEY_VERSION = 1                     # bump when RunSpec semantics change (invalidates keys)
 DEFAULT_TRIALS = 10
-DEFAULT_SHARE = 0.01                # share of the raw link capacity SLAM may use
+DEFAULT_SHARE = 0.01                # share of the raw link capacity SLAM may use (config default)
+BANDWIDTH_SHARE = 0.0015            # fig5/fig6: see the module docstring
 UNLIMITED_MBPS = 1e6
 PAPER_SEQUENCES: tuple[str, ...] = ("V101", "V102", "V103", "room1", "room6")
 ALL_POLICIES: tuple[str, ...] = ("random", "drop_oldest", "orbbuf", "bruteforce", "orbslam3",
@@ -226,11 +231,12 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig5", "Fig. 5: RMS ATE vs available bandwidth (EuRoC V102, V-SLAM)",
           "upload", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
           constraints=(UNLIMITED, *(Constraint("bandwidth", b) for b in (160, 80, 40, 20))),
-          notes=f"constant link, SLAM share {DEFAULT_SHARE}; local map = ORB-SLAM3 default"),
+          share=BANDWIDTH_SHARE,
+          notes=f"constant link, SLAM share {BANDWIDTH_SHARE}; local map = ORB-SLAM3 default"),
     Sweep("fig6", "Fig. 6: RMS ATE under 4G pedestrian traces (EuRoC V102, testbed)",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
           constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
-          edge="compose", time_scale=0.25,
+          edge="compose", time_scale=0.25, share=BANDWIDTH_SHARE,
           notes="device/netem/edge containers (scripts/run-trace.sh), played at 0.25× real "
           "time with the trace stretched by 4× and its capacity × 0.25 (DESIGN §5) so the "
           "Python device keeps up"),
