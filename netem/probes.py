@@ -175,7 +175,10 @@ def udp_probe(dst: str, port: int, count: int, interval: float, size: int) -> di
 
 def udp_sink(port: int) -> dict[str, Any]:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    try:   # root may exceed net.core.rmem_max: a stalled sink must not drop datagrams
+        s.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 8 << 20)
+    except OSError:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
     s.bind(("0.0.0.0", port))
     s.settimeout(0.2)
     print("ready", flush=True)
