@@ -134,6 +134,22 @@ def test_survives_interface_down_and_fails_closed_when_stage_dies(topo: Topology
     subprocess.run(ns_cmd(topo.router, "ip", "link", "set", topo.edge_if, "up"), check=True)
     time.sleep(1.0)
     assert r.poll() is None, "router died when an interface went down"
+    # the edge-side veth vanishes and comes back (e.g. a container restarted): re-installed
+    subprocess.run(ns_cmd(topo.router, "ip", "link", "del", topo.edge_if), check=True)
+    time.sleep(1.2)
+    subprocess.run(["ip", "link", "add", "r0", "netns", topo.receiver, "type", "veth", "peer",
+                    "name", topo.edge_if, "netns", topo.router], check=True)
+    for ns, dev, addr in ((topo.router, topo.edge_if, "10.77.2.1/24"),
+                          (topo.receiver, "r0", "10.77.2.2/24")):
+        subprocess.run(["ip", "-n", ns, "addr", "add", addr, "dev", dev], check=True)
+        subprocess.run(["ip", "-n", ns, "link", "set", dev, "up"], check=True)
+    subprocess.run(["ip", "-n", topo.receiver, "route", "add", "default", "via", "10.77.2.1"],
+                   check=True)
+    time.sleep(2.0)
+    assert r.poll() is None, "router died when an interface was re-created"
+    qd = subprocess.run(ns_cmd(topo.router, "tc", "qdisc", "show", "dev", topo.edge_if),
+                        capture_output=True, text=True).stdout
+    assert "htb" in qd, qd
     echo = _spawn(py_cmd(topo.receiver, "netem.probes", "udp-echo", "--port", "5202"))
     d = probe(topo.sender, "udp-probe", "--dst", RECEIVER_IP, "--port", "5202", "--count", "5")
     _finish(echo)
