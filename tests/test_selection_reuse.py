@@ -15,6 +15,7 @@ from slam.selection.reuse import (
     direct_gains,
     exact_gains,
     grow_inverse,
+    grow_inverse_batched,
     reduced_from_weights,
 )
 from slam.uncertainty import uncertainty
@@ -107,6 +108,9 @@ def test_grow_inverse_matches_inv(spec: tuple[int, int]) -> None:
     got = grow_inverse(B, W[idx[-1], idx[:-1]], float(wa[idx[-1]]))
     want = np.linalg.inv(reduced_from_weights(W, wa, idx))
     assert np.allclose(got, want, rtol=1e-9, atol=1e-12)
+    got_b = grow_inverse_batched(np.stack([B, B]), np.stack([W[idx[-1], idx[:-1]]] * 2),
+                                 np.array([wa[idx[-1]]] * 2))
+    assert np.allclose(got_b[1], want, rtol=1e-9, atol=1e-12)
 
 
 @settings(max_examples=25, deadline=None)

@@ -31,6 +31,7 @@ from slam.selection.reuse import (
     direct_gains,
     exact_gains,
     grow_inverse,
+    grow_inverse_batched,
     inv_batched,
     logdet_or_ninf,
     reduced_from_weights,
@@ -69,7 +70,9 @@ def _gains(mode: str, W: np.ndarray, wa: np.ndarray, beam: _Beam,
     return fn(beam.Bs, st, a, w)
 
 
-SMALL_M = 48   # free-set size up to which child inverses are recomputed in one batched call
+SMALL_M = 48   # free-set size up to which child inverses may be recomputed in one batched call
+WOODBURY_MIN_M = 12     # from this size the batched Woodbury update (O(m²s)) is used instead
+WOODBURY_BATCHED = False   # measured: no gain over the batched inverse at m ≤ 48 here
 
 
 def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
@@ -78,13 +81,16 @@ def _child_inverses(W: np.ndarray, wa: np.ndarray, parent_Bs: np.ndarray,
     """Ĩ(free)⁻¹ of each child (frees (h, m+1)). Small m: one batched inverse of the freshly
     built matrices (exact, no drift); large m (or `rebuild` False): Woodbury + bordering from
     the parent's B."""
-    if rebuild and frees.shape[1] <= SMALL_M:
+    if rebuild and frees.shape[1] <= SMALL_M and (frees.shape[1] <= WOODBURY_MIN_M
+                                                  or not WOODBURY_BATCHED):
         U = W.shape[0]
         Wb = W.ravel().take((frees * U)[:, :, None] + frees[:, None, :])
         M = np.negative(Wb, out=Wb)
         d = np.arange(frees.shape[1])
         M[:, d, d] = wa[frees] - M.sum(axis=2)
         return inv_batched(M)
+    if WOODBURY_BATCHED:
+        return grow_inverse_batched(parent_Bs, a, w)
     return np.stack([grow_inverse(B, a[i], float(w[i])) for i, B in enumerate(parent_Bs)])
 
 

@@ -185,6 +185,40 @@ def batched_direct_gains(W: np.ndarray, wa: np.ndarray, F: np.ndarray, lds: np.n
     return out
 
 
+def grow_inverse_batched(Bs: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """grow_inverse for a stack: Bs (h, m, m), a (h, m), w (h,) → (h, m+1, m+1).
+    Supports are padded to the largest one with r = 0 (exact: identity rows in M)."""
+    h, m, _ = Bs.shape
+    nz = a > 0
+    s = int(nz.sum(axis=1).max())
+    out = np.empty((h, m + 1, m + 1))
+    top = out[:, :m, :m]
+    if s == 0:
+        top[...] = Bs
+        schur = w.astype(float).copy()
+        u = np.zeros((h, m))
+    else:
+        S = np.argsort(~nz, axis=1, kind="stable")[:, :s]                 # (h, s)
+        aS = np.take_along_axis(a, S, axis=1)
+        r = np.sqrt(aS)
+        G = np.take_along_axis(Bs, S[:, None, :], axis=2) * r[:, None, :]  # (h, m, s)
+        M = np.take_along_axis(G, S[:, :, None], axis=1) * r[:, :, None]   # (h, s, s)
+        idx = np.arange(s)
+        M[:, idx, idx] += 1.0
+        rhs = np.concatenate([np.swapaxes(G, 1, 2), r[:, :, None]], axis=2)  # (h, s, m+1)
+        X = np.linalg.solve(M, rhs)
+        np.matmul(G, X[:, :, :m], out=top)
+        np.subtract(Bs, top, out=top)                                       # (A + diag a)⁻¹
+        schur = w + np.einsum("hs,hs->h", r, X[:, :, m])
+        u = np.einsum("hms,hs->hm", np.take_along_axis(top, S[:, None, :], axis=2), aS)
+    v = u / schur[:, None]
+    top += v[:, :, None] * u[:, None, :]
+    out[:, :m, m] = v
+    out[:, m, :m] = v
+    out[:, m, m] = 1.0 / schur
+    return out
+
+
 def grow_inverse(B: np.ndarray, a: np.ndarray, w: float) -> np.ndarray:
     """Inverse of Ĩ(Λ ∪ {n}) from B = Ĩ(Λ)⁻¹ (Woodbury on supp(a), then bordering), O(m²s).
     The new node is the last row/column."""
