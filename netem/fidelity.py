@@ -211,8 +211,9 @@ def measure_cpu_peak(topo: Topology, trace_name: str, share: float, delay_ms: fl
 
 def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float,
                   duration_s: float, msg_bytes: int, workdir: Path,
-                  time_scale: float = 1.0) -> dict[str, Any]:
-    """Zenoh BLOCK publisher (sender ns) → subscriber (receiver ns) through the router."""
+                  time_scale: float = 1.0, drain_s: float = 3.0) -> dict[str, Any]:
+    """Zenoh BLOCK publisher (sender ns) → subscriber (receiver ns) through the router;
+    `drain_s` after the publisher ends for in-flight messages to arrive."""
     from netem.cli import load_link_trace
 
     log = workdir / f"zenoh-{share}.jsonl"
@@ -225,7 +226,7 @@ def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float
         pub = subprocess.run(py_cmd(topo.sender, "netem.probes", "zpub", "--connect", ep,
                                     "--size", str(msg_bytes), "--duration", str(duration_s)),
                              capture_output=True, text=True, timeout=duration_s + 60)
-        time.sleep(3.0)   # let in-flight messages arrive
+        time.sleep(drain_s)   # let in-flight messages arrive
         sres = _finish(sub)
     finally:
         _finish(router)

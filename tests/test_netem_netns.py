@@ -202,7 +202,7 @@ def test_zenoh_block_bytes_cross_the_router(topo: Topology, tmp_path: Path) -> N
     from netem.fidelity import measure_zenoh
 
     res = measure_zenoh(topo, str(csv_trace(tmp_path, [(0, 4.0)])), 1.0, 5.0, 6.0, 10_000,
-                        tmp_path)
+                        tmp_path, drain_s=1.0)
     assert "zenoh_error" not in res, res
     assert res["zenoh_lost"] == 0 and res["zenoh_in_order"]
     assert abs(res["zenoh_rate_err_pct"]) < 3.0
