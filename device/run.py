@@ -4,7 +4,8 @@
 World frame: stereo mode — the body frame at the first frame; stereo-inertial — gravity
 aligned (z up) at the first body position, yaw 0. Frame poses are stored relative to their
 reference keyframe and re-anchored on the final keyframe poses when the trajectory is written
-(so local-BA corrections reach the trajectory, as ORB-SLAM does).
+(so local-BA corrections reach the trajectory, as ORB-SLAM does); the poses as tracked go to
+trajectory_tracking.txt.
 
 Edge link (`--edge inproc|zenoh`, built by device.cli or passed in): the loop calls
 `on_keyframe(kf)` (kf.extra["covis"] set) per inserted keyframe, `tick(seq_time_s)` per frame
@@ -120,6 +121,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                           "policy": run.policy, "mode": run.mode, "trace": cfg.link.up_trace,
                           "scale": cfg.link.time_scale})
     rel_poses: list[tuple[int, int, np.ndarray]] = []     # (t_ns, ref kf, T_ref_c)
+    raw_poses: list[np.ndarray] = []                      # T_w_b as tracked (not re-anchored)
     events: dict[str, int] = {}
     lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": []}
     kf_log: list[dict[str, Any]] = []
@@ -149,6 +151,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             ref = tracker.ref_kf_id if tracker.ref_kf_id is not None else 0
             T_w_ref = mp.keyframes[ref].T_w_c
             rel_poses.append((t_ns, ref, se3_inv(T_w_ref) @ res.T_w_c))
+            raw_poses.append(res.T_w_c @ T_C_B)
             tel.emit("pose", seq_t, {"frame": i, "t_s": t_ns * 1e-9, "tracked": True,
                                      "T_w_b": (res.T_w_c @ T_C_B).ravel()})
         else:
@@ -196,6 +199,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     T_w_b = np.array([mp.keyframes[r].T_w_c @ T_rc @ T_C_B for _, r, T_rc in rel_poses]) \
         if rel_poses else np.zeros((0, 4, 4))
     atomic_write_text(out_dir / "trajectory.txt", tum_text(t_arr, T_w_b))
+    T_raw = np.array(raw_poses) if raw_poses else np.zeros((0, 4, 4))
+    atomic_write_text(out_dir / "trajectory_tracking.txt", tum_text(t_arr, T_raw))
     summary: dict[str, Any] = {
         "sequence": seq.name, "mode": run.mode, "policy": run.policy, "edge": run.edge,
         "frames": int(player.n), "processed": processed, "tracked": tracked,
@@ -225,6 +230,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     gt = seq.groundtruth
     if gt is not None and len(t_arr) >= 3:
         summary["ate"] = ate_se3(np.asarray(gt.t_ns), np.asarray(gt.p), t_arr, T_w_b[:, :3, 3])
+        summary["ate_tracking_poses"] = ate_se3(np.asarray(gt.t_ns), np.asarray(gt.p), t_arr,
+                                                T_raw[:, :3, 3])
     if edge_link is not None and hasattr(edge_link, "summary"):
         try:
             summary["edge_link"] = edge_link.summary()
