@@ -47,7 +47,10 @@ def _sequence(name: str) -> tuple[Any, str]:
 
 
 def tracking_fps(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
-    """Run the device loop on `frames` frames (threaded mapping) and report tracking cost."""
+    """Run the device loop on `frames` frames (inline mapping) and report tracking cost:
+    wall time per frame and CPU time per frame (process time of all threads during tracking,
+    i.e. both ORB threads: 1000/cpu_ms is the fps one core would sustain — independent of
+    other processes competing for the CPU)."""
     import tempfile
     from pathlib import Path
 
@@ -55,12 +58,15 @@ def tracking_fps(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
 
     c = copy.deepcopy(cfg)
     c.run.max_frames = frames
+    c.run.local_mapping_thread = False     # tracking CPU time then excludes local mapping
     with tempfile.TemporaryDirectory() as d:
         s = run_device(c, Path(d), sequence=seq)
     lat = s["latency_ms"]
     return {"frames": s["processed"], "tracked": s["tracked"], "keyframes": s["keyframes"],
             "tracking_fps": s["tracking_fps"], "loop_fps": s["fps"],
-            "tracking_ms": lat["tracking"], "orb_ms_p50": lat["orb"].get("p50"),
+            "tracking_ms": lat["tracking"], "tracking_cpu_ms": lat["tracking_cpu"],
+            "tracking_fps_cpu": 1e3 / lat["tracking_cpu"]["mean"],
+            "orb_ms_p50": lat["orb"].get("p50"),
             "stereo_ms_p50": lat["stereo"].get("p50"), "track_ms_p50": lat["track"].get("p50"),
             "ate_rmse_m": s.get("ate", {}).get("rmse_m")}
 
@@ -214,6 +220,8 @@ def run(args: Any) -> dict[str, Any]:
     fps = out["tracking"]["euroc-micro"]["tracking_fps"]
     r = out["ratio_adaptslam_over_drop_oldest"]
     out["targets"] = {"stereo_tracking_fps_ge_20": fps >= 20,
+                      "stereo_tracking_fps_cpu_ge_20":
+                          out["tracking"]["euroc-micro"]["tracking_fps_cpu"] >= 20,
                       "adaptslam_over_drop_oldest_le_1.05": r is not None and r <= 1.05}
     if not getattr(args, "json", False):
         _print(out)
@@ -223,7 +231,8 @@ def run(args: Any) -> dict[str, Any]:
 def _print(out: dict[str, Any]) -> None:
     print(f"load average (1 min): {out['load_avg_1m_start']:.1f} → {out['load_avg_1m_end']:.1f}")
     for name, t in out["tracking"].items():
-        print(f"tracking {name}: {t['tracking_fps']:.1f} fps (p50 {t['tracking_ms']['p50']:.1f}"
+        print(f"tracking {name}: {t['tracking_fps']:.1f} fps wall, {t['tracking_fps_cpu']:.1f} fps"
+              f" per CPU core (p50 {t['tracking_ms']['p50']:.1f}"
               f" ms; orb {t['orb_ms_p50']:.1f}, stereo {t['stereo_ms_p50']:.1f}, track "
               f"{t['track_ms_p50']:.1f}), loop {t['loop_fps']:.1f} fps")
     p = out["pose_only"]

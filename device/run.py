@@ -123,7 +123,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     rel_poses: list[tuple[int, int, np.ndarray]] = []     # (t_ns, ref kf, T_ref_c)
     raw_poses: list[np.ndarray] = []                      # T_w_b as tracked (not re-anchored)
     events: dict[str, int] = {}
-    lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": []}
+    lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": [],
+                                   "tracking_cpu": []}
     kf_log: list[dict[str, Any]] = []
     last_t_ns: int | None = None
     vi_init_t: float | None = None
@@ -143,7 +144,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         events[res.event] = events.get(res.event, 0) + 1
         for k, v in res.timings_ms.items():
             lat[{"orb_ms": "orb", "stereo_ms": "stereo", "track_ms": "track",
-                 "total_ms": "tracking"}[k]].append(v)
+                 "total_ms": "tracking", "cpu_ms": "tracking_cpu"}[k]].append(v)
         tel.emit("latency", seq_t, {"stage": "tracking", "ms": res.timings_ms["total_ms"]})
         if res.T_w_c is not None:
             tracked += 1

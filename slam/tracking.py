@@ -115,6 +115,7 @@ class Tracker:
         """Track one rectified stereo frame. `T_w_c_init`: pose for (re)initialisation;
         `R_cur_last`: optional rotation prior c_cur ← c_last (e.g. from the gyroscope)."""
         tm: dict[str, float] = {}
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fl, fr = self.ex.extract_pair(left, right)
         t1 = time.perf_counter()
@@ -132,6 +133,7 @@ class Tracker:
                               T_w_c_init)
         tm["track_ms"] = (time.perf_counter() - t2) * 1e3
         tm["total_ms"] = (time.perf_counter() - t0) * 1e3
+        tm["cpu_ms"] = (time.process_time() - c0) * 1e3     # all threads of the process
         res.timings_ms = tm
         res.state = self.state
         return res
