@@ -23,7 +23,14 @@ class MapParams:
 
     loop_min_gap: int = 15        # ignore the last N inserted keyframes as loop candidates
     loop_min_inliers: int = 30
-    loop_top: int = 3
+    loop_top: int = 5
+    # a verified loop is only accepted when another loop hypothesis from one of the last
+    # `consistency_window` queries agrees with it (the relative pose the two imply between
+    # their queries matches the map's, within m / rad): single PnP solutions on repeated
+    # texture are the typical false loop
+    consistency_window: int = 6
+    consistency_m: float = 0.3
+    consistency_rad: float = 0.1
     move_m: float = 1e-3
     move_rad: float = 1e-3
     detect_loops: bool = True
@@ -46,6 +53,8 @@ class DeviceMap:
         self.graph = GlobalPoseGraph()
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
+        self._hyp: list[tuple[LoopCandidate, bool]] = []   # recent hypotheses, (loop, used)
+        self.rejected_loops = 0
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self.version = 0
         self.changed_in: dict[int, int] = {}
@@ -82,14 +91,48 @@ class DeviceMap:
         if detect and self.p.detect_loops:
             recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
             exclude = recent | set(covis) | {kf.kf_id}
+            est = self.graph.poses()
             for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
                 lc = self._verify(cand, kf, votes)
                 if lc is not None:
-                    self.add_loop(lc.cand_id, lc.query_id, lc.T_cand_query)
-                    found.append(lc)
-                    break
+                    found += self._accept_consistent(lc, est)
+            for lc in found:
+                self.add_loop(lc.cand_id, lc.query_id, lc.T_cand_query)
         self.detector.add(kf.kf_id, kf.descriptors)
         return found
+
+    def _accept_consistent(self, lc: LoopCandidate, est: dict[int, np.ndarray]
+                           ) -> list[LoopCandidate]:
+        """Keep the hypothesis; return it (and unused consistent earlier ones) when another
+        recent hypothesis agrees with it (see MapParams)."""
+
+        def implied(h: LoopCandidate) -> np.ndarray:
+            # the query's pose implied by the loop and the candidate's current estimate
+            return est[h.cand_id] @ h.T_cand_query
+
+        def consistent(a: LoopCandidate, b: LoopCandidate) -> bool:
+            # two loops agree when the relative pose they imply between their queries matches
+            # the map's own (locally accurate) relative pose: invariant to the world origin
+            rel_loops = np.linalg.inv(implied(a)) @ implied(b)
+            rel_map = np.linalg.inv(est[a.query_id]) @ est[b.query_id]
+            return not _moved(rel_loops, rel_map, self.p.consistency_m, self.p.consistency_rad)
+
+        recent_q = set(self.graph.ids()[-self.p.consistency_window:])
+        self._hyp = [h for h in self._hyp if h[0].query_id in recent_q]
+        out: list[LoopCandidate] = []
+        ok = False
+        for i, (h, used) in enumerate(self._hyp):
+            if (h.query_id, h.cand_id) == (lc.query_id, lc.cand_id):
+                continue
+            if consistent(h, lc):
+                ok = True
+                if not used:
+                    out.append(h)
+                    self._hyp[i] = (h, True)
+        self._hyp.append((lc, ok))
+        if ok:
+            out.append(lc)
+        return out
 
     def _verify(self, cand_id: int, q: KeyframeUpload, votes: int) -> LoopCandidate | None:
         c = self.kfs[cand_id]

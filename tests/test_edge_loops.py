@@ -64,3 +64,24 @@ def test_out_of_order_arrival_keeps_covisibility_links() -> None:
     assert shuffled.graph.n_factors >= in_order.graph.n_factors
     for k, T in in_order.graph.poses().items():     # same device poses → same map
         assert np.allclose(shuffled.graph.poses()[k], T, atol=1e-6)
+
+
+def test_a_lone_or_inconsistent_loop_is_not_accepted() -> None:
+    from slam.loop_closure import LoopCandidate
+
+    msgs = upload_messages()
+    m = DeviceMap("dev0")
+    for x in msgs:
+        m.insert(x, detect=False)
+    est = m.graph.poses()
+
+    def loop(c: int, q: int, shift_m: float = 0.0) -> LoopCandidate:
+        T = np.linalg.inv(est[c]) @ est[q]
+        T[:3, 3] += [shift_m, 0.0, 0.0]
+        return LoopCandidate(c, q, T, 100, 20)
+
+    true1, wrong, true2 = loop(0, 16), loop(4, 17, shift_m=1.0), loop(2, 18)
+    assert m._accept_consistent(true1, est) == []        # alone: kept as a hypothesis only
+    assert m._accept_consistent(wrong, est) == []        # disagrees with true1
+    got = m._accept_consistent(true2, est)               # agrees with true1: both accepted
+    assert {(h.cand_id, h.query_id) for h in got} == {(0, 16), (2, 18)}
