@@ -15,6 +15,8 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
     "device": ("device.bench", "run", "tracking fps and local-map latency per policy"),
     "netem": ("netem.fidelity", "bench", "trace-shaping fidelity in network namespaces"),
     "evaluation": ("evaluation.bench", "run", "report time, .rrd size, ATE vs evo"),
+    "sequences": ("sequences.bench", "run",
+                  "renderer CPU ms per stereo frame, ORB density on renders vs real frames"),
     "edge": ("experiments.edge_bench", "run_bench",
              "keyframe message sizes, encode/decode time, link use under a binding budget"),
 }
