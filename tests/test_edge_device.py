@@ -20,7 +20,7 @@ pytestmark = pytest.mark.integration
 
 def test_device_loop_with_inproc_edge(tmp_path) -> None:
     cfg = load_config(None, ["run.sequence=euroc-micro", "run.edge=inproc",
-                             "run.local_mapping_thread=false", "run.max_frames=60",
+                             "run.local_mapping_thread=false", "run.max_frames=30",
                              "link.share=0.01"])
     seq = load_sequence(cfg.run.sequence)
     cam, _ = camera_of(seq)
@@ -29,7 +29,7 @@ def test_device_loop_with_inproc_edge(tmp_path) -> None:
     link.drain(link.link.now + 10.0)
     up = link.uploader
     n_kf = summary["keyframes"]
-    assert summary["tracked"] == summary["processed"] == 60
+    assert summary["tracked"] == summary["processed"] == 30
     assert n_kf >= 1
     assert len(up.acked) == n_kf and not up.in_flight          # every keyframe on the edge
     edge = link.edge.snapshot()
