@@ -9,8 +9,10 @@ Statistic of a claim over the cells it averages (sequence × mode, or traces, ..
 group independently. Verdict rule (stated in the report):
   reproduced        our mean has the paper's sign (for ratios: same side of 1) AND our 95% CI
                     overlaps the paper's value ±50% (relative: [0.5 p, 1.5 p]);
-  direction only    same sign, but the CI misses the paper's value ±50%;
-  not reproduced    opposite sign (or zero);
+  direction only    same sign, the CI misses the paper's value ±50% but excludes the null
+                    (0; 1 for ratios): a significant effect in the paper's direction;
+  not reproduced    opposite sign (or zero), or a CI that misses the band and contains the
+                    null;
   insufficient data fewer than 2 trials in a group, or a cell missing.
 """
 
@@ -29,8 +31,10 @@ Verdict = Literal["reproduced", "direction only", "not reproduced", "insufficien
 VERDICT_RULE = (
     "**reproduced** if our mean has the paper's sign (ratios: the same side of 1) and our 95% "
     "bootstrap CI overlaps the paper's value ±50% (relative); **direction only** if the sign "
-    "matches but the CI misses that band; **not reproduced** if the sign is opposite; "
-    "**insufficient data** with fewer than 2 trials in a group or missing cells.")
+    "matches, the CI misses that band but excludes the null (0, or 1 for ratios); **not "
+    "reproduced** if the sign is opposite or the CI misses the band and contains the null; "
+    "**insufficient data** with fewer than 2 trials in a group or missing cells. The band is "
+    "lenient: with few trials a CI that overlaps it can still be noise — read N and the CI.")
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,8 @@ def verdict(kind: str, paper: float, est: Estimate | None) -> Verdict:
     band = sorted((ref + (paper - ref) * (1 - TOLERANCE), ref + (paper - ref) * (1 + TOLERANCE)))
     if np.isfinite(est.lo) and est.lo <= band[1] and est.hi >= band[0]:
         return "reproduced"
-    return "direction only"
+    significant = est.lo > ref if theirs > 0 else est.hi < ref
+    return "direction only" if significant else "not reproduced"
 
 
 @dataclass(frozen=True)

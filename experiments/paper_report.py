@@ -149,6 +149,13 @@ def _mean_of(rows: list[dict[str, Any]], name: str, digits: int) -> str:
     return f"{np.mean(v):.{digits}f}" if v else "–"
 
 
+def _by_policy(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    g: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        g[r["spec"]["policy"]].append(r)
+    return dict(g)
+
+
 def _lm_errors(rows: list[dict[str, Any]]) -> str:
     """Local-mapping failures (e.g. BruteForce above its combination cap) summed over runs."""
     v = [r["metrics"].get("summary.local_mapping.errors") for r in rows]
@@ -206,6 +213,11 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok
     if sweep.name == "table1":
+        L += ["", "Split per keyframe (mean over runs of the per-run mean, ms): policy — "
+              "selection / local BA: " + ", ".join(
+                  f"{p} {_mean_of(rs_, 'summary.local_map_selection_ms', 2)} / "
+                  f"{_mean_of(rs_, 'summary.local_ba_ms', 1)}"
+                  for p, rs_ in _by_policy(rows).items()) + "."]
         L += ["", "Paper, Table I (ms): " + ", ".join(
             f"{p} {m:.1f}±{s:.1f}" for p, (m, s) in cl.TABLE1_PAPER_MS.items()) + "."]
     if sweep.name == "fig3" and "l_loc=any" in panels:   # orbslam3: the same in every panel

@@ -75,3 +75,9 @@ def test_verdict_edges() -> None:
     assert (m, s) == (2.0, 1.0) and lo == pytest.approx(2 - 4.302653 / np.sqrt(3), rel=1e-5)
     assert cl.estimate("ratio", [([2.0, 2.0], [1.0, 1.0])]).value == pytest.approx(2.0)
     assert cl.estimate("reduction", []) is None
+
+
+def test_direction_needs_a_significant_effect() -> None:
+    assert cl.verdict("ratio", 3.4, cl.Estimate(1.09, 0.82, 1.42, 1, 2)) == "not reproduced"
+    assert cl.verdict("ratio", 3.4, cl.Estimate(1.2, 1.1, 1.3, 1, 5)) == "direction only"
+    assert cl.verdict("reduction", 0.7, cl.Estimate(0.1, -0.05, 0.2, 2, 3)) == "not reproduced"
