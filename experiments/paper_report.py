@@ -128,12 +128,24 @@ def _num(x: float, d: int = 4) -> str:
 
 
 def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
-    """name → 'real images (euroc)' | 'render on the real trajectory' | 'not available: ...'."""
+    """name → 'real images (...)' | 'render on the real trajectory ...' | 'not available: ...',
+    by the copy `load_sequence` would pick (download, shared copy, then a render)."""
     from sequences import load_sequence
+    from sequences.catalogue import CATALOGUE
+    from sequences.loader import available
 
     out = {}
     for n in sorted(set(names)):
         try:
+            if n in CATALOGUE:
+                have = available(n)
+                if not have:
+                    out[n] = "not available here (neither downloaded nor rendered)"
+                elif have[0] in ("download", "shared"):
+                    out[n] = f"real images ({have[0]} copy)"
+                else:
+                    out[n] = f"render on the real trajectory + real IMU ({have[0][7:]})"
+                continue
             k = load_sequence(n).kind
             out[n] = "render on the real trajectory + real IMU" if k == "render" \
                 else f"real images ({k})"
