@@ -48,6 +48,11 @@ class TrackerConfig:
     th_depth_baselines: float = 60.0      # close/far threshold, in baselines (ORB-SLAM ThDepth)
     max_speed_mps: float = 4.0            # pose-jump sanity bound (translation)
     max_angular_speed_rps: float = 4.0    # pose-jump sanity bound (rotation)
+    max_accel_mps2: float = 15.0          # deviation from the motion model: translation …
+    max_ang_accel_rps2: float = 60.0      # … and rotation, on top of the margins below
+    prediction_margin_m: float = 0.12
+    prediction_margin_rad: float = 0.1
+    ref_min_keyframes: int = 1            # reference-KF points counted if seen by ≥ this many
     n_local_keyframes: int = 20
     reinit_after_lost_frames: int = 20
     camera_rate_hz: float = 20.0
@@ -178,7 +183,7 @@ class Tracker:
         maxd = self.map.max_distance(pids)
         result = None
         event = "tracked"
-        if self.state == TrackState.OK:
+        if self.state == TrackState.OK or self.lost_frames < 5:
             result = self._search_and_optimise(frame, T_pred, pids, P_w, desc, maxd,
                                                self.cfg.coarse_radius_px)
             if result is None or result[1] < self.cfg.min_inliers:
@@ -197,10 +202,20 @@ class Tracker:
             T_c_w = result[0]
             lost_dt = dt * (1 + self.lost_frames)
             dtrans, drot = pose_delta(se3_inv(self.last.T_c_w), se3_inv(T_c_w))
-            if (dtrans > self.cfg.max_speed_mps * lost_dt + 0.05
-                    or drot > self.cfg.max_angular_speed_rps * lost_dt + 0.05):
+            jump = (dtrans > self.cfg.max_speed_mps * lost_dt + 0.05
+                    or drot > self.cfg.max_angular_speed_rps * lost_dt + 0.05)
+            if not jump and self.velocity is not None and self.state == TrackState.OK \
+                    and event == "tracked":
+                # constant-velocity prediction vs result: bounded by an acceleration
+                ptrans, prot = pose_delta(se3_inv(T_pred), se3_inv(T_c_w))
+                jump = (ptrans > self.cfg.prediction_margin_m
+                        + 0.5 * self.cfg.max_accel_mps2 * dt**2
+                        or prot > self.cfg.prediction_margin_rad
+                        + 0.5 * self.cfg.max_ang_accel_rps2 * dt**2)
+            if jump:
                 self.counters["rejected_jump"] += 1
-                self.last_rejection = (dtrans, drot, result[1])
+                self.last_rejection = (dtrans, drot, result[1], locals().get("ptrans"),
+                                       locals().get("prot"))
                 ok = False
                 event = "rejected_jump"
         if not ok:
@@ -380,8 +395,10 @@ class Tracker:
         n_ref = 0
         if ref is not None:
             rp = ref.point_ids[ref.point_ids >= 0]
-            # ORB-SLAM counts a stereo observation twice (nMinObs 2 or 3 → 1 or 2 keyframes)
-            min_obs = 1 if n_kfs <= 2 else 2
+            # ORB-SLAM counts points seen by ≥ nMinObs observations; its local mapping adds
+            # observations by fusion/triangulation, which we do not, so count every point of
+            # the reference keyframe (ref_min_keyframes = 1) — else keyframes get far too sparse
+            min_obs = 1 if n_kfs <= 2 else self.cfg.ref_min_keyframes
             n_ref = int((self.map.n_observations(rp) >= min_obs).sum())
         close = np.isfinite(frame.depth) & (frame.depth < self.th_depth)
         tracked = frame.point_ids >= 0
