@@ -50,7 +50,8 @@ def load_rows(store: Any) -> list[dict[str, Any]]:
             mets[cl.LATENCY_METRIC] = local_map_latency_ms(mets)
         rows.append({"run_id": r["run_id"], "status": r["status"], "spec": spec,
                      "metrics": mets, "error": r["extra"].get("error"),
-                     "seconds": r["extra"].get("seconds")})
+                     "seconds": r["extra"].get("seconds"),
+                     "code_rev": r["extra"].get("code_rev") or r.get("git_rev")})
     return rows
 
 
@@ -196,6 +197,14 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
          f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
                                      f"**first {max_frames} frames only (reduced run)**") + ".",
          ""]
+    revs: dict[str, int] = defaultdict(int)
+    for r in rows:
+        revs[str(r.get("code_rev") or "unknown")] += 1
+    L += ["Code revision(s) of these runs: " + ", ".join(
+        f"`{k[:12]}{'+dirty' if k.endswith('+dirty') else ''}` ({v} runs)"
+        for k, v in sorted(revs.items())) + (
+        " — **mixed revisions: cells may compare different code**" if len(revs) > 1 else "")
+        + ".", ""]
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)

@@ -9,6 +9,7 @@ report.md, metrics.json).
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import signal
@@ -109,11 +110,25 @@ def spec_config(spec: RunSpec) -> dict[str, Any]:
     return config_from_dict({}, spec_overrides(spec)).to_dict()
 
 
+CODE_REV_ENV = "ADAPTSLAM_CODE_REV"
+
+
+@functools.cache
+def code_revision() -> str | None:
+    """The code the runs execute: $ADAPTSLAM_CODE_REV (set when running from an exported
+    snapshot, which has no .git), else `git rev-parse HEAD` (+dirty) of the project."""
+    from evaluation.store import git_revision
+
+    return os.environ.get(CODE_REV_ENV) or git_revision(PROJECT_ROOT)
+
+
 def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
     """Results-store run row fields for `spec` (columns + extra_json keys)."""
+    rev = code_revision()
     return {"run_id": spec.key, "sequence": spec.sequence, "policy": spec.policy,
             "mode": spec.mode, "trace": spec.trace_name, "seed": spec.seed,
-            "spec": spec.spec_dict(), "cell_key": spec.cell_key, "sweep": sweep or spec.sweep}
+            "spec": spec.spec_dict(), "cell_key": spec.cell_key, "sweep": sweep or spec.sweep,
+            "git_rev": rev, "code_rev": rev}
 
 
 # ------------------------------------------------------------------ planning ------------
