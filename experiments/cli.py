@@ -42,6 +42,10 @@ def register(subparsers: Any) -> None:
     ps.add_argument("--db", type=Path, default=None,
                     help=f"results store (default <results>/{DB_NAME})")
     ps.add_argument("--no-progress", action="store_true", help="plain lines, no progress bar")
+    ps.add_argument("--snapshot", action="store_true",
+                    help="run from an export of the committed HEAD (<results>/snapshots/<rev>) "
+                    "so edits made to the work tree meanwhile do not change the code mid-sweep; "
+                    "every run records the revision")
     ps.set_defaults(func=_sweep)
 
     pr = subparsers.add_parser(
@@ -75,6 +79,16 @@ def _sweep(args: argparse.Namespace) -> int:
     from experiments import runner
     from experiments.sweeps import SWEEPS, get_sweep
 
+    if args.snapshot and not args.dry_run:
+        import os
+        import sys
+
+        snap, rev = runner.export_snapshot(results_root() / "snapshots")
+        argv = [a for a in sys.argv[1:] if a != "--snapshot"]
+        print(f"sweep: running from snapshot {snap} (rev {rev[:12]})", flush=True)
+        os.chdir(snap)
+        os.execve(sys.executable, [sys.executable, "-m", "adaptslam.cli", *argv],
+                  runner.snapshot_env(rev))
     if args.name == "list":
         for s in SWEEPS.values():
             print(f"{s.name:7s} {len(s.expand()):5d} runs (N={s.trials})  {s.title}")

@@ -131,6 +131,42 @@ def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
             "git_rev": rev, "code_rev": rev}
 
 
+def export_snapshot(dest_root: Path) -> tuple[Path, str]:
+    """Export the committed HEAD (`git archive`, no uncommitted edits) to dest_root/<rev12>/
+    (atomic: temp dir + rename; reused if present). Sweeps run from such a snapshot so that
+    concurrent edits to the work tree never mix into a cell. Returns (folder, full rev)."""
+    import io
+    import tarfile
+    import tempfile
+
+    rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
+                         text=True, check=True, timeout=10).stdout.strip()
+    dest = dest_root / rev[:12]
+    if (dest / "adaptslam" / "cli.py").is_file():
+        return dest, rev
+    data = subprocess.run(["git", "archive", "--format=tar", rev], cwd=PROJECT_ROOT,
+                          capture_output=True, check=True, timeout=120).stdout
+    dest_root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{rev[:12]}.", dir=dest_root))
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data)) as tf:
+            tf.extractall(tmp, filter="data")
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return dest, rev
+
+
+def snapshot_env(rev: str) -> dict[str, str]:
+    """Environment for a process running from a snapshot: the same data/results folders."""
+    from adaptslam.paths import results_root, shared_root
+
+    return dict(os.environ, ADAPTSLAM_SHARED=str(shared_root()),
+                ADAPTSLAM_CACHE=str(cache_root()), ADAPTSLAM_RESULTS=str(results_root()),
+                **{CODE_REV_ENV: rev})
+
+
 # ------------------------------------------------------------------ planning ------------
 def completed_keys(store: Any, keys: Sequence[str] | None = None) -> set[str]:
     """Run keys already `complete` in the results store (evaluation.store.ResultsStore)."""
