@@ -85,6 +85,11 @@ def _sweep(args: argparse.Namespace) -> int:
 
         snap, rev = runner.export_snapshot(results_root() / "snapshots")
         argv = [a for a in sys.argv[1:] if a != "--snapshot"]
+        for i, a in enumerate(argv[:-1]):           # paths must survive the chdir
+            if a == "--db":
+                argv[i + 1] = str(Path(argv[i + 1]).resolve())
+            elif a.startswith("--db="):
+                argv[i] = "--db=" + str(Path(a[5:]).resolve())
         print(f"sweep: running from snapshot {snap} (rev {rev[:12]})", flush=True)
         os.chdir(snap)
         os.execve(sys.executable, [sys.executable, "-m", "adaptslam.cli", *argv],
