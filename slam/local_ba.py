@@ -132,7 +132,17 @@ def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         res.initial_error = float(graph.error(values))
-        result = opt.optimize()
+        # one LM step per call: GTSAM holds the GIL inside a call, so stepping lets the
+        # tracking thread run between iterations (optimize() would block it throughout)
+        prev = res.initial_error
+        for _ in range(max_iterations):
+            opt.iterate()
+            time.sleep(0)
+            err = float(opt.error())
+            if prev - err <= 1e-4 * max(prev, 1e-12):
+                break
+            prev = err
+        result = opt.values()
         res.iterations = int(opt.iterations())
         res.final_error = float(graph.error(result))
     except RuntimeError as e:      # indeterminant system etc.: keep the map as it was
