@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Build the testbed's container images from nothing (no registry): `make images`.
 #
-#   scripts/build-images.sh            build what is missing, print the image names
-#   scripts/build-images.sh --tags     only print ADAPTSLAM_*_IMAGE=... lines (no work)
+#   scripts/build-images.sh            build what is missing, print ADAPTSLAM_*_IMAGE=... lines
+#   scripts/build-images.sh --tags     only print those lines (no work)
 #
 # Images (tags are content hashes of their inputs, so only changed inputs rebuild):
-#   adaptslam-base:<h>   debootstrap bookworm rootfs (docker/build-base.sh)
-#   adaptslam-app:<h>    device + edge     (docker/requirements/app.txt, no rerun/pyarrow)
-#   adaptslam-netem:<h>  the netem router  (docker/requirements/netem.txt + netfilterqueue)
-#   adaptslam-eval:<h>   evaluation        (docker/requirements/evaluation.txt, with rerun)
-# Inputs of <h>: the base tag, the image's Dockerfile, requirement set, requirements.lock,
-# docker/entrypoint.sh, docker/healthcheck.sh and every file of the project's Python packages + pyproject.toml.
+#   adaptslam-base:<h>        debootstrap bookworm rootfs (docker/build-base.sh)
+#   adaptslam-<n>-deps:<h>    base + /opt/venv of one requirement set, installed offline
+#                             (docker/deps.Dockerfile; netem: docker/netem-deps.Dockerfile)
+#                             inputs: base tag, Dockerfile, requirement set, requirements.lock
+#   adaptslam-<n>:<h>         deps + the project wheel + entry point (docker/final.Dockerfile)
+#                             inputs: deps tag, final.Dockerfile, docker/*.sh, netem_shim.py,
+#                             every file of the project's Python packages + pyproject.toml
+#   n = app (device + edge, no rerun/pyarrow), netem (router), eval (evaluation, with rerun).
 # The wheelhouse (pip download of cp311 manylinux wheels, constrained by requirements.lock)
 # lives in $ADAPTSLAM_CACHE/wheelhouse (default data/wheelhouse), outside git.
 set -euo pipefail
@@ -22,6 +24,9 @@ die() { echo "build-images: error: $*" >&2; exit 1; }
 PACKAGES=(adaptslam slam wire sequences traces device edge netem evaluation experiments)
 IMAGES=(app netem eval)
 declare -A REQS=([app]=app [netem]=netem [eval]=evaluation)
+declare -A DEPSFILE=([app]=deps [netem]=netem-deps [eval]=deps)
+FINAL_INPUTS=(docker/final.Dockerfile docker/entrypoint.sh docker/healthcheck.sh
+              docker/netem_shim.py)
 cache=${ADAPTSLAM_CACHE:-$project/data}
 wheelhouse="$cache/wheelhouse"
 work=${ADAPTSLAM_BUILD:-$project/build}/images
@@ -36,21 +41,27 @@ nfq_version=$(grep -i '^netfilterqueue==' requirements.lock | cut -d= -f3 || tru
 nfq_version=${nfq_version:-1.1.0}
 
 src_files() {  # the project's own files that go into the wheel, sorted
-  find "${PACKAGES[@]}" -type f ! -path '*/__pycache__/*' ! -name '*.pyc' 2>/dev/null | LC_ALL=C sort
+  find "${PACKAGES[@]}" -type f ! -path '*/__pycache__/*' ! -name '*.pyc' 2>/dev/null |
+    LC_ALL=C sort
   echo pyproject.toml; echo README.md
 }
-src_hash=$(src_files | xargs sha256sum | sha256sum | cut -c1-16)
+# The tree can change while we build (other work in progress): stage a snapshot first and
+# hash the snapshot, so the tag always describes what is inside the image.
+mkdir -p "$work"
+stage=$(mktemp -d "$work/src.XXXXXX")
+trap 'rm -rf "$stage"' EXIT
+src_files | tar -c -T - | tar -C "$stage" -x
+src_hash=$( (cd "$stage" && find . -type f | LC_ALL=C sort | xargs sha256sum) | sha256sum |
+  cut -c1-16)
 
-image_tag() {  # image_tag NAME -> adaptslam-NAME:<hash>
-  local name=$1 h
-  h=$( { echo "$base $src_hash nfq=$nfq_version"; cat "docker/$name.Dockerfile" \
-        "docker/requirements/${REQS[$name]}.txt" requirements.lock docker/entrypoint.sh docker/healthcheck.sh docker/netem_shim.py; } |
-      sha256sum | cut -c1-12)
-  echo "adaptslam-$name:$h"
-}
-
-declare -A TAG
-for n in "${IMAGES[@]}"; do TAG[$n]=$(image_tag "$n"); done
+declare -A DEPS TAG
+for n in "${IMAGES[@]}"; do
+  h=$( { echo "$base nfq=$nfq_version"; cat "docker/${DEPSFILE[$n]}.Dockerfile" \
+        "docker/requirements/${REQS[$n]}.txt" requirements.lock; } | sha256sum | cut -c1-12)
+  DEPS[$n]="adaptslam-$n-deps:$h"
+  h=$( { echo "${DEPS[$n]} $src_hash"; cat "${FINAL_INPUTS[@]}"; } | sha256sum | cut -c1-12)
+  TAG[$n]="adaptslam-$n:$h"
+done
 print_tags() {
   echo "ADAPTSLAM_BASE_IMAGE=$base"
   echo "ADAPTSLAM_APP_IMAGE=${TAG[app]}"
@@ -58,11 +69,10 @@ print_tags() {
   echo "ADAPTSLAM_EVAL_IMAGE=${TAG[eval]}"
 }
 if [ "${1:-}" = "--tags" ]; then print_tags; exit 0; fi
+have() { docker image inspect "$1" >/dev/null 2>&1; }
 
 missing=()
-for n in "${IMAGES[@]}"; do
-  docker image inspect "${TAG[$n]}" >/dev/null 2>&1 || missing+=("$n")
-done
+for n in "${IMAGES[@]}"; do have "${TAG[$n]}" || missing+=("$n"); done
 if [ ${#missing[@]} -eq 0 ]; then
   log "all images up to date (cached)"; print_tags; exit 0
 fi
@@ -78,10 +88,9 @@ clean_pip() {
 [ -x "$host_pip" ] || die "$host_pip not found: run \`make setup\` first"
 
 wheel_set() {  # wheel_set SET -> fills $wheelhouse/SET (cp311 manylinux wheels only)
-  local set=$1 dir="$wheelhouse/$1" stamp h
+  local set=$1 dir="$wheelhouse/$1" h
   h=$(cat "docker/requirements/$set.txt" requirements.lock | sha256sum | cut -c1-16)
-  stamp="$dir/.complete-$h"
-  [ -f "$stamp" ] && return 0
+  [ -f "$dir/.complete-$h" ] && return 0
   log "wheelhouse: downloading the '$set' set (cp311 manylinux wheels)"
   mkdir -p "$dir"
   clean_pip download -q --only-binary=:all: --python-version 3.11 --implementation cp \
@@ -89,60 +98,76 @@ wheel_set() {  # wheel_set SET -> fills $wheelhouse/SET (cp311 manylinux wheels 
     --platform manylinux_2_28_x86_64 --platform any \
     -r "docker/requirements/$set.txt" -c requirements.lock -d "$dir" ||
     die "pip download of docker/requirements/$set.txt failed"
-  # the exact file list this set installs (pins from the lock, as resolved)
   rm -f "$dir"/.complete-*
-  touch "$stamp"
+  touch "$dir/.complete-$h"
 }
 
-stage_context() {  # stage_context NAME -> $work/ctx-NAME with Dockerfile, wheels/, dist/
-  local n=$1 ctx="$work/ctx-$1" set=${REQS[$1]}
-  rm -rf "$ctx"; mkdir -p "$ctx/wheels" "$ctx/dist" "$ctx/sdist"
-  cp "docker/$n.Dockerfile" "$ctx/Dockerfile"
-  cp docker/entrypoint.sh docker/healthcheck.sh docker/netem_shim.py "$ctx/"
-  cp "docker/requirements/$set.txt" "$ctx/wheels/requirements.txt"
-  cp -l "$wheelhouse/$set"/*.whl "$ctx/wheels/" 2>/dev/null || cp "$wheelhouse/$set"/*.whl "$ctx/wheels/"
-  cp "$dist"/*.whl "$ctx/dist/"
-  if [ "$n" = netem ]; then
-    cp "$wheelhouse/sdist"/*.tar.gz "$ctx/sdist/"
-    cp -r "$wheelhouse/sdist/tools" "$ctx/sdist/"
-    echo "netfilterqueue==$nfq_version" >>"$ctx/wheels/requirements.txt"
-  fi
-}
-
-# The project as a wheel, built from a staged copy of exactly the hashed files.
-dist="$work/dist-$src_hash"
-if ! ls "$dist"/*.whl >/dev/null 2>&1; then
-  log "building the project wheel"
-  stage="$work/src-$src_hash"; rm -rf "$stage" "$dist"; mkdir -p "$stage" "$dist"
-  src_files | tar -c -T - | tar -C "$stage" -x
-  clean_pip wheel -q --no-deps --no-build-isolation -w "$dist" "$stage" >"$work/wheel.log" 2>&1 ||
-    die "pip wheel of the project failed"
-  rm -rf "$stage"
-fi
-
-for n in "${missing[@]}"; do
-  wheel_set "${REQS[$n]}"
-  if [ "$n" = netem ] && ! ls "$wheelhouse/sdist"/[Nn]etfilter[Qq]ueue-"$nfq_version".tar.gz >/dev/null 2>&1; then
+nfq_sources() {  # the netfilterqueue sdist + pinned build tools, for netem-deps.Dockerfile
+  if ! ls "$wheelhouse/sdist"/[Nn]etfilter[Qq]ueue-"$nfq_version".tar.gz >/dev/null 2>&1; then
     log "wheelhouse: fetching the netfilterqueue $nfq_version source (no manylinux wheel exists)"
     mkdir -p "$wheelhouse/sdist"
     clean_pip download -q --no-binary=:all: --no-deps --no-build-isolation \
       "netfilterqueue==$nfq_version" -d "$wheelhouse/sdist" || die "pip download netfilterqueue failed"
   fi
-  if [ "$n" = netem ] && ! ls "$wheelhouse/sdist/tools"/wheel-*.whl >/dev/null 2>&1; then
-    # build tools for the sdist, pinned by the lock (the rootfs venv's setuptools lacks bdist_wheel)
+  if ! ls "$wheelhouse/sdist/tools"/wheel-*.whl >/dev/null 2>&1; then
+    # the rootfs venv's setuptools lacks bdist_wheel: pinned setuptools + wheel from the lock
     clean_pip download -q --only-binary=:all: -c requirements.lock setuptools wheel \
       -d "$wheelhouse/sdist/tools" || die "pip download setuptools/wheel failed"
   fi
-  stage_context "$n"
-  log "docker build ${TAG[$n]} (log: $work/build-$n.log)"
+}
+
+build() {  # build TAG CONTEXT LOGNAME DOCKER-BUILD-ARGS...
+  local tag=$1 ctx=$2 name=$3 s; shift 3
+  log "docker build $tag (log: $work/build-$name.log)"
   s=$(date +%s)
-  nice docker build --force-rm --build-arg "BASE=$base" -t "${TAG[$n]}" "$work/ctx-$n" \
-    >"$work/build-$n.log" 2>&1 || { tail -20 "$work/build-$n.log" >&2; die "docker build of ${TAG[$n]} failed"; }
-  log "built ${TAG[$n]} in $(( $(date +%s) - s )) s ($(docker image inspect -f '{{.Size}}' "${TAG[$n]}" | awk '{printf "%.0f MB", $1/1e6}'))"
-  rm -rf "$work/ctx-$n"
-  # drop older tags of this image (ignored when a container still uses one)
-  docker images --format '{{.Repository}}:{{.Tag}}' "adaptslam-$n" | grep -vx "${TAG[$n]}" |
+  nice docker build --force-rm "$@" -t "$tag" "$ctx" >"$work/build-$name.log" 2>&1 ||
+    { tail -20 "$work/build-$name.log" >&2; die "docker build of $tag failed"; }
+  log "built $tag in $(( $(date +%s) - s )) s ($(docker image inspect -f '{{.Size}}' "$tag" |
+    awk '{printf "%.0f MB", $1/1e6}'))"
+  rm -rf "$ctx"
+  # drop older tags of this repository (ignored when a container still uses one)
+  docker images --format '{{.Repository}}:{{.Tag}}' "${tag%%:*}" | grep -vx "$tag" |
     xargs -r docker rmi >/dev/null 2>&1 || true
+}
+
+# The project as a wheel, built from the snapshot.
+dist="$work/dist-$src_hash"
+if ! ls "$dist"/*.whl >/dev/null 2>&1; then
+  log "building the project wheel"
+  rm -rf "$dist"; mkdir -p "$dist"
+  clean_pip wheel -q --no-deps --no-build-isolation -w "$dist" "$stage" >"$work/wheel.log" 2>&1 ||
+    die "pip wheel of the project failed (see $work/wheel.log)"
+fi
+
+for n in "${missing[@]}"; do
+  if ! have "${DEPS[$n]}"; then
+    set=${REQS[$n]} ctx="$work/ctx-$n-deps"
+    wheel_set "$set"
+    rm -rf "$ctx"; mkdir -p "$ctx/wheels" "$ctx/sdist"
+    cp "docker/${DEPSFILE[$n]}.Dockerfile" "$ctx/Dockerfile"
+    cp "docker/requirements/$set.txt" "$ctx/wheels/requirements.txt"
+    cp -l "$wheelhouse/$set"/*.whl "$ctx/wheels/" 2>/dev/null || cp "$wheelhouse/$set"/*.whl "$ctx/wheels/"
+    if [ "$n" = netem ]; then
+      nfq_sources
+      cp "$wheelhouse/sdist"/*.tar.gz "$ctx/sdist/"
+      cp -r "$wheelhouse/sdist/tools" "$ctx/sdist/"
+      echo "netfilterqueue==$nfq_version" >>"$ctx/wheels/requirements.txt"
+    fi
+    build "${DEPS[$n]}" "$ctx" "$n-deps" --build-arg "BASE=$base"
+  fi
+  ctx="$work/ctx-$n" root="$work/ctx-$n/root"
+  rm -rf "$ctx"
+  mkdir -p "$root/opt/venv/bin" "$root/usr/local/bin" "$root/usr/local/lib/adaptslam"
+  cp docker/final.Dockerfile "$ctx/Dockerfile"
+  cp docker/entrypoint.sh docker/healthcheck.sh "$root/usr/local/bin/"
+  cp docker/netem_shim.py "$root/usr/local/lib/adaptslam/"
+  clean_pip install -q --no-deps --no-compile --target "$root/opt/venv/lib/python3.11/site-packages" \
+    "$dist"/*.whl || die "unpacking the project wheel failed"
+  rm -rf "$root/opt/venv/lib/python3.11/site-packages/bin"
+  printf '#!/opt/venv/bin/python\nimport sys\n\nfrom adaptslam.cli import main\n\nsys.exit(main())\n' \
+    >"$root/opt/venv/bin/adaptslam"
+  chmod 755 "$root/opt/venv/bin/adaptslam"
+  build "${TAG[$n]}" "$ctx" "$n" --build-arg "DEPS=${DEPS[$n]}"
 done
 log "images ready in $(( $(date +%s) - t0 )) s"
 print_tags

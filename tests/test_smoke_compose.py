@@ -107,3 +107,24 @@ def test_smoke_compose(tmp_path: Path) -> None:
     nets = subprocess.run(["docker", "network", "ls", "-q", "--filter", label],
                           capture_output=True, text=True, check=True).stdout.split()
     assert ps == [] and nets == [], (ps, nets)
+
+
+def test_compose_path_probe_saturated(tmp_path: Path) -> None:
+    """The same stack with docker/compose.probe.yaml: the device saturates the shaped uplink
+    with Zenoh BLOCK (50 × 40 kB), so the capacity check is exercised where it binds."""
+    reason = docker_unavailable()
+    if reason:
+        pytest.skip(f"Docker unavailable ({reason}); the smoke above ran the in-process path")
+    run_id = f"probe-{time.strftime('%Y%m%d-%H%M%S')}"
+    rc, out = run_trace(tmp_path, run_id, {"PROBE": "1", "TIME_SCALE": "1",
+                                           "LINK_SCALE": "0.1"})
+    assert rc == 0, out[-3000:]
+    stack = json.loads((tmp_path / run_id / "stack.json").read_text())
+    assert stack["all_healthy"], stack["health_seen"]
+    recv = json.loads((tmp_path / run_id / "probe-recv.json").read_text())
+    assert recv["complete"] and recv["messages"] == 50, recv
+    pc = stack["path_check"]
+    assert abs(pc["bytes_ratio"] - 1.0) <= 0.05, pc
+    assert pc["busy_intervals"] >= 2, pc            # the link really was the bottleneck
+    assert pc["capacity_violations"] == 0, pc
+    assert stack["left_running"] == [], stack["left_running"]

@@ -1,7 +1,10 @@
-# evaluation image: the base rootfs + a venv with docker/requirements/evaluation.txt (rerun,
-# evo, matplotlib) + the project. Built by scripts/build-images.sh.
+# Dependencies image of app (device + edge) and eval: the base rootfs + /opt/venv with one
+# requirement set (docker/requirements/<set>.txt, pins from requirements.lock), installed
+# offline from the host-built wheelhouse. Tagged adaptslam-<name>-deps:<hash of the inputs>
+# by scripts/build-images.sh, so it is rebuilt only when the lock/requirements change; the
+# project itself is added on top by final.Dockerfile.
 ARG BASE
-FROM ${BASE} AS deps
+FROM ${BASE} AS install
 COPY wheels /wheels
 RUN python3 -m venv /opt/venv && \
     env -i PATH=/opt/venv/bin:/usr/bin:/bin HOME=/root /opt/venv/bin/pip install -q \
@@ -9,12 +12,8 @@ RUN python3 -m venv /opt/venv && \
       -r /wheels/requirements.txt
 
 FROM ${BASE}
-COPY --from=deps /opt/venv /opt/venv
-COPY dist /tmp/dist
-RUN env -i PATH=/opt/venv/bin:/usr/bin:/bin HOME=/root /opt/venv/bin/pip install -q \
-      --no-index --no-cache-dir --disable-pip-version-check --no-deps /tmp/dist/*.whl && \
-    rm -rf /tmp/dist && /opt/venv/bin/adaptslam --help >/dev/null
-COPY entrypoint.sh healthcheck.sh /usr/local/bin/
+COPY --from=install /opt/venv /opt/venv
+
 ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     ADAPTSLAM_SHARED=/shared ADAPTSLAM_CACHE=/cache ADAPTSLAM_RESULTS=/results

@@ -1,8 +1,8 @@
-# netem router image: the base rootfs + a venv with docker/requirements/netem.txt, the project
-# and netfilterqueue, which has no manylinux wheel: built here from its sdist against Debian's
-# libnetfilter-queue-dev with Debian's cython3 (the sdist's pre-generated _impl.c predates
-# Python 3.11, so it is deleted and regenerated). Runtime: libnetfilter-queue1 is in the base.
-# The build stage needs the Debian mirror (apt); docker caches it.
+# Dependencies image of netem (the router): the base rootfs + /opt/venv with
+# docker/requirements/netem.txt and netfilterqueue, which has no manylinux wheel: built here
+# from its sdist against Debian's libnetfilter-queue-dev with Debian's cython3 (the sdist's
+# pre-generated _impl.c predates Python 3.11, so it is deleted and regenerated). Runtime:
+# libnetfilter-queue1 is in the base. The build stage needs the Debian mirror (apt).
 ARG BASE
 FROM ${BASE} AS nfq
 RUN apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q \
@@ -28,14 +28,9 @@ RUN python3 -m venv /opt/venv && \
 
 FROM ${BASE}
 COPY --from=deps /opt/venv /opt/venv
-COPY dist /tmp/dist
-RUN env -i PATH=/opt/venv/bin:/usr/bin:/bin HOME=/root /opt/venv/bin/pip install -q \
-      --no-index --no-cache-dir --disable-pip-version-check --no-deps /tmp/dist/*.whl && \
-    rm -rf /tmp/dist && /opt/venv/bin/adaptslam --help >/dev/null
-COPY entrypoint.sh healthcheck.sh /usr/local/bin/
-COPY netem_shim.py /usr/local/lib/adaptslam/
+
 ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     ADAPTSLAM_SHARED=/shared ADAPTSLAM_CACHE=/cache ADAPTSLAM_RESULTS=/results
 ENTRYPOINT ["/usr/local/bin/entrypoint.sh"]
-CMD ["adaptslam", "netem", "--help"]
+CMD ["adaptslam", "--help"]
