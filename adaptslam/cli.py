@@ -10,10 +10,18 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from adaptslam.config import ConfigError
 from adaptslam.paths import DataNotFoundError
+
+# The SLAM and selection maths work on small matrices (tens of rows), where a multi-threaded
+# BLAS costs far more in thread hand-offs than it gains (measured ~10x slower upload selection
+# on a loaded 2-core machine). Single-threaded unless the user says otherwise; set before
+# numpy (adaptslam.config/paths do not import it) is first imported by any subcommand.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # subcommand name -> module with register(subparsers). Missing modules are skipped quietly
 # only while the project is being built; every listed one should exist.
