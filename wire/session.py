@@ -39,7 +39,11 @@ def open_session(listen: list[str], connect: list[str]) -> Any:
     for ep in [*listen, *connect]:
         if not isinstance(ep, str) or "/" not in ep:
             raise ValueError(f"zenoh endpoint {ep!r}: expected e.g. tcp/127.0.0.1:7447")
-    return zenoh.open(session_config(listen, connect))
+    try:
+        return zenoh.open(session_config(listen, connect))
+    except Exception as e:  # zenoh.ZError (port in use, bad locator, ...): one clear line
+        raise ValueError(f"cannot open a Zenoh session (listen={list(listen)}, "
+                         f"connect={list(connect)}): {e}") from None
 
 
 def bulk_publisher(session: Any, key: str) -> Any:
