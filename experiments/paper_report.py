@@ -209,8 +209,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
     head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean [{unit}] " \
-           f"| std | 95% CI | tracked | KFs | mean K_loc | LM errors |"
-    L += [head, "|" + "---|" * 14]
+           f"| std | 95% CI | tracked | KFs | uploaded | mean K_loc | LM errors |"
+    L += [head, "|" + "---|" * 15]
     defined = [s.policy for s in sweep.expand(trials=1)]
     order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
@@ -230,6 +230,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
                  f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
                  f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
                  f"{_mean_of(rs, 'summary.keyframes', 0)} | "
+                 f"{_mean_of(rs, 'summary.kf_uploaded_fraction', 2)} | "
                  f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} |")
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok

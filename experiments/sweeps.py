@@ -14,12 +14,15 @@ Which policy the sweep varies (`role`):
   both    the policy does both (paper §VIII-B, real network traces).
 
 Bandwidths (fig5) and traces (fig6) are the link's raw capacity in Mbit/s; SLAM may use
-`share` of it (`link.share`, DESIGN §5). Our keyframe messages are ~38 KB (features, not
-images) and the device inserts ~0.77 keyframes/s on V102 (64 in 83.5 s, measured), an upload
-demand of ≈0.235 Mbit/s; the paper's keyframes are far larger. BANDWIDTH_SHARE = 0.0015 puts
-that demand at the paper's 160 Mbit/s (≈ unconstrained), half of it at 80, a quarter at 40,
-an eighth at 20 — the regime of the paper's Fig. 5 — and the 4G pedestrian traces (30–42
-Mbit/s mean) at ~20–27 % of it. Where the link is unlimited (fig2/3/4) the share does not
+`share` of it (`link.share`, DESIGN §5). Our keyframe messages are ~38.5 KB (features, not
+images); the device inserted 15 keyframes in the first 200 frames (10 s) of the V102 render
+(measured at rev 64365b9; an earlier device made 0.77/s), an upload demand of ≈0.46 Mbit/s —
+the paper's keyframes are far larger. BANDWIDTH_SHARE = 0.003 puts that demand at ≈ the
+paper's 160 Mbit/s (≈ unconstrained), half of it at 80, a quarter at 40, an eighth at 20 —
+the regime of the paper's Fig. 5 — and the 4G pedestrian traces (30–42 Mbit/s mean) at
+~20–27 % of it. Re-derive it if the device's keyframe rate changes (the report prints the
+uploaded fraction).
+Where the link is unlimited (fig2/3/4) the share does not
 matter (DEFAULT_SHARE 0.01 = the config default). "Unlimited" = a constant 10^6 Mbit/s link.
 """
 
@@ -33,7 +36,7 @@ from typing import Literal
 KEY_VERSION = 1                     # bump when RunSpec semantics change (invalidates keys)
 DEFAULT_TRIALS = 10
 DEFAULT_SHARE = 0.01                # share of the raw link capacity SLAM may use (config default)
-BANDWIDTH_SHARE = 0.0015            # fig5/fig6: see the module docstring
+BANDWIDTH_SHARE = 0.003             # fig5/fig6: see the module docstring
 UNLIMITED_MBPS = 1e6
 PAPER_SEQUENCES: tuple[str, ...] = ("V101", "V102", "V103", "room1", "room6")
 ALL_POLICIES: tuple[str, ...] = ("random", "drop_oldest", "orbbuf", "bruteforce", "orbslam3",

@@ -47,6 +47,7 @@ def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig5")
     md = Path(res["report"]).read_text()
     assert "| V101 | stereo | 10 | unlimited | adaptslam | 3 | 0 | 0.3000 | 0.0000 |" in md, md
+    assert "| tracked | KFs | uploaded | mean K_loc | LM errors |" in md
     assert "tracking lost" in md and "not run" in md
     assert "V101: not available here" in md or "V101: real" in md or "V101: render" in md
     pngs = sorted(p.name for p in (tmp_path / "paper" / "img").iterdir())

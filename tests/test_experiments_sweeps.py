@@ -94,7 +94,7 @@ def test_spec_config_realises_the_spec() -> None:
     assert cfg["selection"]["l_loc_stereo"] == 20 and cfg["selection"]["l_f_stereo"] == 9
     assert cfg["run"]["policy"] == "orbbuf" and cfg["upload"]["policy"] == "orbslam3"
     assert cfg["link"]["share"] == 0.01
-    assert runner.spec_config(get_sweep("fig5").expand(trials=1)[0])["link"]["share"] == 0.0015
+    assert runner.spec_config(get_sweep("fig5").expand(trials=1)[0])["link"]["share"] == 0.003
     bw = next(x for x in get_sweep("fig5").expand(trials=1) if x.constraint.value == 40)
     cfg = runner.spec_config(bw)
     from traces import load_trace
