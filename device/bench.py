@@ -4,7 +4,8 @@ construction (selection) + optimisation (local BA)).
 
 The keyframe stream is recorded once (tracking + inline local mapping with DropOldest), each
 keyframe snapshotted as inserted (features, map-point links, new points, pose); it is then
-replayed into a fresh map for every policy, so every policy sees identical keyframes.
+replayed into a fresh map per policy, policies in lock-step keyframe by keyframe, so every
+policy sees identical keyframes and the same machine load.
 Sources: the V102/V101 render when present (first N frames), else the synthetic room.
 The 1-minute load average is reported: this 2-core machine is shared, so absolute times vary.
 """
@@ -71,8 +72,10 @@ def tracking_fps(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
             "ate_rmse_m": s.get("ate", {}).get("rmse_m")}
 
 
-def record_stream(seq: Any, cfg: Config, frames: int) -> tuple[list[KfSnapshot], Any, Any]:
-    """Track `frames` frames with inline DropOldest local mapping; snapshot each keyframe."""
+def record_stream(seq: Any, cfg: Config, frames: int, start: int = 0
+                  ) -> tuple[list[KfSnapshot], Any, Any]:
+    """Track frames [start, start+frames) with inline DropOldest local mapping; snapshot
+    each keyframe as inserted."""
     from device.run import camera_of
     from slam.features import OrbExtractor
     from slam.local_mapping import LocalMapper
@@ -93,7 +96,7 @@ def record_stream(seq: Any, cfg: Config, frames: int) -> tuple[list[KfSnapshot],
                      l_loc, l_f, False, orb.scale_factor, cfg.run.ba_iterations)
     stream: list[KfSnapshot] = []
     T_w_c0 = np.asarray(rect.T_B_C0rect, np.float64)
-    for i in range(min(frames, len(seq.cam_t_ns))):
+    for i in range(start, min(start + frames, len(seq.cam_t_ns))):
         left, right = rect.remap(*seq.load_stereo(i))
         res = tr.track(i, int(seq.cam_t_ns[i]), left, right, T_w_c_init=T_w_c0)
         kf = res.keyframe
@@ -109,41 +112,53 @@ def record_stream(seq: Any, cfg: Config, frames: int) -> tuple[list[KfSnapshot],
     return stream, cam, rect
 
 
-def replay(stream: list[KfSnapshot], policy_name: str, cfg: Config, cam: Any,
-           rect: Any) -> dict[str, Any]:
-    """Insert the recorded keyframes into a fresh map; local mapping with `policy_name`."""
+def replay(stream: list[KfSnapshot], policies: list[str], cfg: Config, cam: Any,
+           rect: Any) -> dict[str, dict[str, Any]]:
+    """Insert the recorded keyframes into one fresh map per policy and run local mapping,
+    all policies in lock-step (keyframe by keyframe), so load changes of this shared machine
+    hit every policy alike."""
     from slam.local_mapping import LocalMapper
     from slam.map import Map
     from slam.selection import get_policy
     from slam.uncertainty import PoseGraph
 
-    mp = Map()
-    graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)
     l_loc, l_f = cfg.local_map_sizes("stereo")
-    lm = LocalMapper(mp, cam, rect.T_B_C0rect, get_policy(policy_name, cfg.selection), graph,
-                     l_loc, l_f, False, 1.2, cfg.run.ba_iterations)
-    sel, ba, n_loc, n_fix, errors = [], [], [], [], []
+    maps, mappers = {}, {}
+    rec: dict[str, dict[str, list]] = {}
+    for name in policies:
+        maps[name] = Map()
+        graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)
+        mappers[name] = LocalMapper(maps[name], cam, rect.T_B_C0rect,
+                                    get_policy(name, cfg.selection), graph, l_loc, l_f, False,
+                                    1.2, cfg.run.ba_iterations)
+        rec[name] = {"sel": [], "ba": [], "loc": [], "fix": [], "err": []}
     for snap in stream:
-        kf = copy.deepcopy(snap.kf)
-        kf.point_ids[snap.new_idx] = -1
-        mp.add_keyframe(kf)
-        ids = mp.create_points(kf, snap.new_idx, snap.new_pos)
-        if not np.array_equal(ids, snap.new_ids):
-            raise RuntimeError("replay: map point ids diverged from the recording")
-        try:
-            st = lm.process(kf.id)
-        except Exception as e:  # e.g. brute force above its cap: reported, not fatal
-            errors.append(f"kf {kf.id}: {type(e).__name__}: {e}")
-            continue
-        sel.append(st.selection_ms)
-        ba.append(st.ba_ms)
-        n_loc.append(len(st.local))
-        n_fix.append(len(st.fixed))
-    tot = [a + b for a, b in zip(sel, ba, strict=True)]
-    return {"selection_ms": percentiles(sel), "ba_ms": percentiles(ba),
-            "total_ms": percentiles(tot), "mean_local": float(np.mean(n_loc)) if n_loc else 0,
-            "mean_fixed": float(np.mean(n_fix)) if n_fix else 0, "errors": errors[:5],
-            "n_errors": len(errors)}
+        for name in policies:
+            mp, r = maps[name], rec[name]
+            kf = copy.deepcopy(snap.kf)
+            kf.point_ids[snap.new_idx] = -1
+            mp.add_keyframe(kf)
+            ids = mp.create_points(kf, snap.new_idx, snap.new_pos)
+            if not np.array_equal(ids, snap.new_ids):
+                raise RuntimeError("replay: map point ids diverged from the recording")
+            try:
+                st = mappers[name].process(kf.id)
+            except Exception as e:  # e.g. brute force above its cap: reported, not fatal
+                r["err"].append(f"kf {kf.id}: {type(e).__name__}: {e}")
+                continue
+            r["sel"].append(st.selection_ms)
+            r["ba"].append(st.ba_ms)
+            r["loc"].append(len(st.local))
+            r["fix"].append(len(st.fixed))
+    out: dict[str, dict[str, Any]] = {}
+    for name, r in rec.items():
+        tot = [a + b for a, b in zip(r["sel"], r["ba"], strict=True)]
+        out[name] = {"selection_ms": percentiles(r["sel"]), "ba_ms": percentiles(r["ba"]),
+                     "total_ms": percentiles(tot),
+                     "mean_local": float(np.mean(r["loc"])) if r["loc"] else 0.0,
+                     "mean_fixed": float(np.mean(r["fix"])) if r["fix"] else 0.0,
+                     "errors": r["err"][:5], "n_errors": len(r["err"])}
+    return out
 
 
 def pose_only_cost(repeats: int = 20) -> dict[str, float]:
@@ -199,20 +214,19 @@ def run(args: Any) -> dict[str, Any]:
         out["tracking"][rname] = tracking_fps(render, 100 if quick else 300, cfg)
     out["pose_only"] = pose_only_cost(5 if quick else 20)
     src, sname = (render, rname) if rname != "synthetic" else _sequence("V101")
-    frames = 150 if quick else 700
+    frames, start = (120, 480) if quick else (400, 400)     # a moving part of V102/V101
     if sname == "synthetic":
+        start = 0
         from device.synthetic import SyntheticSequence
 
         src = SyntheticSequence(60 if quick else 240, seed=3, speed=2.5,
                                 width=376 if quick else 752, height=240 if quick else 480)
     t0 = time.perf_counter()
-    stream, cam, rect = record_stream(src, cfg, frames)
-    out["stream"] = {"source": sname, "frames": min(frames, len(src.cam_t_ns)),
+    stream, cam, rect = record_stream(src, cfg, frames, start)
+    out["stream"] = {"source": sname, "start_frame": start,
+                     "frames": min(frames, len(src.cam_t_ns) - start),
                      "keyframes": len(stream), "record_s": time.perf_counter() - t0}
-    pol: dict[str, Any] = {}
-    for name in TABLE_ORDER:
-        if name in LOCAL_POLICIES:
-            pol[name] = replay(stream, name, cfg, cam, rect)
+    pol = replay(stream, [n for n in TABLE_ORDER if n in LOCAL_POLICIES], cfg, cam, rect)
     out["local_map"] = pol
     out["ratio_adaptslam_over_drop_oldest"] = _ratio(pol["adaptslam"], pol["drop_oldest"])
     out["ratio_orbslam3_over_adaptslam"] = _ratio(pol["orbslam3"], pol["adaptslam"])
