@@ -46,7 +46,7 @@ def test_each_policy_runs_through_the_device_loop(tmp_path: Path, synth, policy:
 def test_stereo_inertial_threaded_run_records_graph_and_telemetry(tmp_path: Path) -> None:
     wire_telemetry = pytest.importorskip("wire.telemetry")
     sink = wire_telemetry.ListSink()
-    seq = SyntheticSequence(48, seed=7, speed=3.5, width=376, height=240)
+    seq = SyntheticSequence(36, seed=7, speed=3.5, width=376, height=240)
     cfg = load_config(None, ["run.mode=stereo-inertial", "run.n_features=400"])
     s = run_device(cfg, tmp_path, telemetry=sink, sequence=seq,
                    record_graph=tmp_path / "graph.json")

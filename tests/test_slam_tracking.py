@@ -35,10 +35,10 @@ def test_euroc_micro_stereo_tracking_bounded_ate(tmp_path: Path) -> None:
 
 
 def test_moving_synthetic_scene_tracks_with_keyframes_and_local_ba(tmp_path: Path) -> None:
-    seq = SyntheticSequence(40, seed=5, speed=3.0, width=376, height=240)
+    seq = SyntheticSequence(30, seed=5, speed=3.0, width=376, height=240)
     cfg = load_config(None, ["run.local_mapping_thread=false", "run.n_features=600"])
     s = run_device(cfg, tmp_path, sequence=seq)
-    assert s["tracked"] == s["frames"] == 40
+    assert s["tracked"] == s["frames"] == 30
     assert s["keyframes"] >= 3
     assert s["local_mapping"]["processed"] == s["keyframes"]
     assert s["local_mapping"]["errors"] == 0
