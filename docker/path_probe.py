@@ -94,7 +94,16 @@ def send(args: argparse.Namespace) -> int:
     for _ in range(args.count):
         pub.put(payload)
     t1 = time.time()
-    time.sleep(args.linger)  # let the queues drain before reading counters
+    # put() returns once Zenoh has the data, not once it crossed the shaped link: wait until
+    # the interface has been quiet for --linger seconds (queues drained), at most --timeout
+    deadline = time.time() + args.timeout
+    quiet_since, last = time.time(), _counters(dev)["tx_bytes"]
+    while time.time() - quiet_since < args.linger and time.time() < deadline:
+        time.sleep(0.25)
+        now = _counters(dev)["tx_bytes"]
+        if now - last > 1000:          # more than keep-alives
+            quiet_since = time.time()
+        last = now
     c1 = _counters(dev)
     pub.undeclare()
     s.close()
@@ -118,7 +127,7 @@ def main() -> int:
     w.add_argument("--connect", required=True)
     w.add_argument("--count", type=int, required=True)
     w.add_argument("--size", type=int, default=40_000)
-    w.add_argument("--timeout", type=float, default=60.0)
+    w.add_argument("--timeout", type=float, default=300.0)
     w.add_argument("--linger", type=float, default=2.0)
     w.add_argument("--out", type=Path, required=True)
     w.set_defaults(func=send)
