@@ -562,6 +562,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"    {f.name}{'/' if f.is_dir() else ''}")
     if not args.probe:
         print(headline(run_dir))
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            d = json.loads((run_dir / "device" / "summary.json").read_text())
+            if d.get("dropped", 0) > 0.1 * max(1, d.get("frames", 0)):
+                say(f"note: the device dropped {d['dropped']} of {d['frames']} frames (slower "
+                    f"than real time × {args.time_scale} here); a smaller TIME_SCALE (e.g. "
+                    f"{args.time_scale / 4:g}) slows the sequence and the trace together")
     if rec["failure"]:
         say(f"error: {rec['failure']} (partial results kept, marked INCOMPLETE)")
         return 1
