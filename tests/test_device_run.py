@@ -139,3 +139,16 @@ def test_cli_run_writes_outputs(tmp_path: Path, capsys) -> None:
     s = json.loads(capsys.readouterr().out)
     assert s["frames"] == 8 and s["policy"] == "drop_oldest"
     assert (tmp_path / "trajectory.txt").is_file() and (tmp_path / "summary.json").is_file()
+
+
+def test_realtime_playback_drops_late_frames_and_counts_them(tmp_path: Path) -> None:
+    from sequences import load_sequence
+
+    seq = load_sequence("euroc-micro")
+    # 10× faster than real time (5 ms per frame): tracking cannot keep up, frames are dropped
+    cfg = load_config(None, ["run.realtime=true", "link.time_scale=10", "run.max_frames=16",
+                             "run.local_mapping_thread=false"])
+    s = run_device(cfg, tmp_path, sequence=seq)
+    assert s["dropped"] > 0
+    assert s["processed"] + s["dropped"] + s["bad_frames"] == s["frames"] == 16
+    assert s["tracked"] == s["processed"]
