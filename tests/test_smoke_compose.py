@@ -75,6 +75,7 @@ def check_run_outputs(run_dir: Path) -> dict:
     return summary
 
 
+@pytest.mark.timeout(2700)   # a cold first run builds the images (≈ 10–15 min here)
 def test_smoke_compose(tmp_path: Path) -> None:
     reason = docker_unavailable()
     run_id = f"smoke-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -109,6 +110,7 @@ def test_smoke_compose(tmp_path: Path) -> None:
     assert ps == [] and nets == [], (ps, nets)
 
 
+@pytest.mark.timeout(900)
 def test_compose_path_probe_saturated(tmp_path: Path) -> None:
     """The same stack with docker/compose.probe.yaml: the device saturates the shaped uplink
     with Zenoh BLOCK (50 × 40 kB), so the capacity check is exercised where it binds."""
