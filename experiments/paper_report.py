@@ -63,19 +63,22 @@ def _sig(spec: dict[str, Any]) -> tuple[Any, ...]:
     return tuple(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence")
 
 
-def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]) -> dict[tuple[Any, Any], list[dict]]:
-    """Rows belonging to `sweep`, keyed by variant (max_frames, edge): the row's spec matches
+def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
+               ) -> dict[tuple[Any, Any, str], list[dict]]:
+    """Rows belonging to `sweep`, keyed by variant (max_frames, edge, code revision: runs of
+    different code are never pooled into one claim): the row's spec matches
     one of the sweep's cells in everything but the sequence, and the sequence is one of the
     sweep's or a stand-in outside the paper's set (e.g. euroc-micro via --sequences)."""
     from dataclasses import asdict
 
     cells = {_sig({**asdict(s), "constraint": asdict(s.constraint)})
              for s in sweep.expand(trials=1)}
-    out: dict[tuple[Any, Any], list[dict]] = defaultdict(list)
+    out: dict[tuple[Any, Any, str], list[dict]] = defaultdict(list)
     for r in rows:
         seq = r["spec"].get("sequence")
         if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in PAPER_SEQUENCES):
-            out[(r["spec"].get("max_frames"), r["spec"].get("edge"))].append(r)
+            out[(r["spec"].get("max_frames"), r["spec"].get("edge"),
+                 str(r.get("code_rev") or "unknown"))].append(r)
     return out
 
 
@@ -186,25 +189,19 @@ def _panel(sweep: Sweep, spec: dict[str, Any]) -> str:
     return f"{spec['sequence']}-{'V' if spec['mode'] == 'stereo' else 'VI'}"
 
 
-def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, Any]],
+def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[str, Any]],
                    out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
     from evaluation import plots
 
     metric = cl.LATENCY_METRIC if sweep.name == "table1" else "ate_rmse"
     unit = "ms" if sweep.name == "table1" else "m"
-    max_frames, edge = variant
+    max_frames, edge, rev = variant
     L = [f"## {sweep.title}", "", f"Sweep `{sweep.name}` ({sweep.role} policy; {sweep.notes}); "
          f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
                                      f"**first {max_frames} frames only (reduced run)**") + ".",
          ""]
-    revs: dict[str, int] = defaultdict(int)
-    for r in rows:
-        revs[str(r.get("code_rev") or "unknown")] += 1
-    L += ["Code revision(s) of these runs: " + ", ".join(
-        f"`{k[:12]}{'+dirty' if k.endswith('+dirty') else ''}` ({v} runs)"
-        for k, v in sorted(revs.items())) + (
-        " — **mixed revisions: cells may compare different code**" if len(revs) > 1 else "")
-        + ".", ""]
+    L += [f"Code revision of these runs: `{rev[:12]}{'+dirty' if rev.endswith('+dirty') else ''}`"
+          " (runs of other revisions are reported in their own sections).", ""]
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
@@ -248,7 +245,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
             g.update(ref)
         panels = panels or {"l_loc=any": ref}
     files = []
-    tag = "" if max_frames is None else f"_mf{max_frames}"
+    tag = ("" if max_frames is None else f"_mf{max_frames}") + f"_{rev[:7]}"
     for panel, groups in sorted(panels.items()):
         name = f"{sweep.name}{tag}_{panel}.png".replace("/", "_").replace(" ", "")
         if sweep.name == "table1":
@@ -272,7 +269,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any], rows: list[dict[str, 
                         "ci": None if est is None else (est.lo, est.hi),
                         "cells": 0 if est is None else est.cells,
                         "min_trials": 0 if est is None else est.min_trials,
-                        "max_frames": max_frames})
+                        "max_frames": max_frames, "code_rev": rev})
         if est is None:
             L.append(f"| {c.text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
         else:
@@ -337,7 +334,8 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
                             "cells": 0, "min_trials": 0, "max_frames": None}
                            for c in cl.CLAIMS if c.sweep == name]
             continue
-        for variant in sorted(variants, key=lambda v: (v[0] is not None, v[0] or 0, str(v[1]))):
+        for variant in sorted(variants, key=lambda v: (v[0] is not None, v[0] or 0, str(v[1]),
+                                                       v[2])):
             rs = variants[variant]
             used_seqs |= {r["spec"]["sequence"] for r in rs}
             sec, res = _sweep_section(sweep, variant, rs, out_dir, img_rel)
@@ -348,7 +346,8 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
     for c in all_claims:
         kind = next(x.kind for x in cl.CLAIMS if x.text == c["claim"])
         ours = "–" if c["ours"] is None else _pct(c["ours"], kind)
-        mf = "" if c["max_frames"] is None else f" (first {c['max_frames']} frames)"
+        mf = ("" if c["max_frames"] is None else f" (first {c['max_frames']} frames)") + (
+            f" @{c['code_rev'][:7]}" if c.get("code_rev") else "")
         L.append(f"| {c['sweep']}{mf} | {c['claim']} | {_pct(c['paper'], kind)} | {ours} | "
                  f"{c['verdict']} |")
     L += ["", "## Sequences used", ""]

@@ -24,19 +24,25 @@ def _fill(db: Path, jitter: float = 0.0) -> None:
         for s in specs:
             if s.mode != "stereo":
                 continue
-            rid = st.add_run({**store_meta(s), "status": "complete", "seconds": 12.0})
+            rid = st.add_run({**store_meta(s), "status": "complete", "seconds": 12.0,
+                              "code_rev": "abc1234"})
             v = ATE[s.policy] * (1 + jitter * rng.standard_normal())
             st.add_metrics(rid, {"ate_rmse": (v, "m"), "local_map_latency_ms": (
                 {"adaptslam": 160.0, "drop_oldest": 140.0}.get(s.policy, 130.0), "ms")})
         bad = specs[-1]
-        st.add_run({**store_meta(bad), "status": "incomplete", "error": "tracking lost"})
+        st.add_run({**store_meta(bad), "status": "incomplete", "error": "tracking lost",
+                    "code_rev": "abc1234"})
+        # the same cell run by other code: reported apart, never pooled
+        other = next(s for s in specs if s.policy == "random" and s.mode == "stereo")
+        rid = st.add_run({**store_meta(other), "run_id": "other-code", "code_rev": "fff9999"})
+        st.add_metrics(rid, {"ate_rmse": (5.0, "m")})
 
 
 def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     db = tmp_path / "r.sqlite"
     _fill(db)
     res = write_paper_report(db, tmp_path / "paper", sweeps=["fig2", "fig5"])
-    by = {c["claim"]: c for c in res["claims"]}
+    by = {c["claim"]: c for c in res["claims"] if c.get("code_rev") == "abc1234"}
     r = by["Fig. 2: AdaptSLAM vs Random, RMS ATE, avg over sequences (V+VI)"]
     assert r["ours"] == pytest.approx(0.70) and r["verdict"] == "reproduced"
     assert r["cells"] == 2 and r["min_trials"] == 3
@@ -44,21 +50,24 @@ def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     assert d["ours"] == pytest.approx(1 - 0.3 / 0.1) and d["verdict"] == "not reproduced"
     o = by["Fig. 2: AdaptSLAM vs ORBBuf"]          # +14% vs paper 42% ± 50% = [21%, 63%]
     assert o["ours"] == pytest.approx(1 - 0.30 / 0.35) and o["verdict"] == "direction only"
-    assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig5")
+    assert all(c["verdict"] == "insufficient data" for c in res["claims"]
+               if c["sweep"] == "fig5" or c.get("code_rev") == "fff9999")
     md = Path(res["report"]).read_text()
     assert "| V101 | stereo | 10 | unlimited | adaptslam | 3 | 0 | 0.3000 | 0.0000 |" in md, md
     assert "| tracked | KFs | uploaded | mean K_loc | LM errors |" in md
     assert "tracking lost" in md and "not run" in md
     assert "V101: not available here" in md or "V101: real" in md or "V101: render" in md
     pngs = sorted(p.name for p in (tmp_path / "paper" / "img").iterdir())
-    assert pngs == ["fig2_V101-V.png", "fig2_V102-V.png"]
+    assert pngs == ["fig2_abc1234_V101-V.png", "fig2_abc1234_V102-V.png",
+                    "fig2_fff9999_V101-V.png"]
+    assert "Code revision of these runs: `fff9999`" in md
 
 
 def test_ci_from_noisy_trials_contains_the_truth(tmp_path: Path) -> None:
     db = tmp_path / "r.sqlite"
     _fill(db, jitter=0.05)
     res = write_paper_report(db, tmp_path / "p", sweeps=["fig2"])
-    r = next(c for c in res["claims"] if "Random" in c["claim"])
+    r = next(c for c in res["claims"] if "Random" in c["claim"] and c["code_rev"] == "abc1234")
     lo, hi = r["ci"]
     assert lo < r["ours"] < hi and lo < 0.70 < hi
 
