@@ -24,6 +24,7 @@ from experiments.sweeps import PAPER_SEQUENCES, SWEEPS, Sweep
 
 MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "upload_policy",
                                  "l_loc", "l_f", "constraint", "share")
+UNPINNED = "unpinned"       # runs stored before code revisions were recorded per sweep run
 LATENCY_PARTS: tuple[str, ...] = ("latency.local_map_selection.mean", "latency.local_ba.mean")
 
 
@@ -51,7 +52,7 @@ def load_rows(store: Any) -> list[dict[str, Any]]:
         rows.append({"run_id": r["run_id"], "status": r["status"], "spec": spec,
                      "metrics": mets, "error": r["extra"].get("error"),
                      "seconds": r["extra"].get("seconds"),
-                     "code_rev": r["extra"].get("code_rev") or r.get("git_rev")})
+                     "code_rev": r["extra"].get("code_rev") or UNPINNED})
     return rows
 
 
@@ -78,7 +79,7 @@ def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
         seq = r["spec"].get("sequence")
         if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in PAPER_SEQUENCES):
             out[(r["spec"].get("max_frames"), r["spec"].get("edge"),
-                 str(r.get("code_rev") or "unknown"))].append(r)
+                 str(r.get("code_rev") or UNPINNED))].append(r)
     return out
 
 
@@ -200,8 +201,15 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
          f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
                                      f"**first {max_frames} frames only (reduced run)**") + ".",
          ""]
-    L += [f"Code revision of these runs: `{rev[:12]}{'+dirty' if rev.endswith('+dirty') else ''}`"
-          " (runs of other revisions are reported in their own sections).", ""]
+    if rev == UNPINNED:
+        L += ["**Unpinned code**: these runs were made from the live work tree while other "
+              "areas were committing, before runs recorded their code revision; runs in one "
+              "cell may come from different code. Their numbers are listed, **no claim is "
+              "judged** on them.", ""]
+    else:
+        L += [f"Code revision of these runs: `{rev[:12]}"
+              f"{'+dirty' if rev.endswith('+dirty') else ''}` (runs of other revisions are "
+              "reported in their own sections).", ""]
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
@@ -263,7 +271,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     results = []
     for c in (c for c in cl.CLAIMS if c.sweep == sweep.name):
         est = cl.estimate(c.kind, claim_pairs(c, rows))
-        v = cl.verdict(c.kind, c.paper, est)
+        v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
         results.append({"sweep": sweep.name, "claim": c.text, "paper": c.paper, "verdict": v,
                         "ours": None if est is None else est.value,
                         "ci": None if est is None else (est.lo, est.hi),
