@@ -214,6 +214,61 @@ def netem_counters(stack: Stack) -> dict[str, dict[str, int]]:
     return res
 
 
+SAMPLER = r"""
+import json, os, sys, time
+dev, out = sys.argv[1], sys.argv[2]
+st = f"/sys/class/net/{dev}/statistics/"
+with open(out, "a", buffering=1) as f:
+    while True:
+        b = int(open(st + "tx_bytes").read()); p = int(open(st + "tx_packets").read())
+        f.write(json.dumps({"t": time.monotonic(), "tx_bytes": b, "tx_packets": p}) + "\n")
+        time.sleep(0.2)
+"""
+
+
+def start_sampler(stack: Stack, run_id: str) -> None:
+    """Sample netem's uplink egress counters (edge_net interface) every 0.2 s inside the
+    container, on CLOCK_MONOTONIC — the clock of netem's interval log — into
+    results/<run-id>/netem-samples.jsonl (independent of netem's own accounting)."""
+    c = stack.containers().get("netem")
+    if not c:
+        return
+    subprocess.run(["docker", "exec", "-d", c["id"], "sh", "-c",
+                    '. /run/adaptslam/ifaces.env; exec python -c "$0" "$ADAPTSLAM_IF_EDGE_NET"'
+                    f' /results/{run_id}/netem-samples.jsonl', SAMPLER], capture_output=True)
+
+
+def per_second_check(samples: list[dict[str, float]], up: list[dict[str, Any]]
+                     ) -> dict[str, Any]:
+    """Bytes delivered in each 1-s window (from the samples) vs the capacity netem applied
+    over that window (∫ applied_bps / 8 over the interval log's wall_start..wall_end)."""
+    segs = sorted((float(r["wall_start"]), float(r["wall_end"]), float(r["applied_bps"]))
+                  for r in up if "wall_start" in r and "applied_bps" in r)
+    if len(samples) < 10 or not segs:
+        return {"windows": 0}
+
+    def capacity_bytes(a: float, b: float) -> float | None:
+        if a < segs[0][0] or b > segs[-1][1]:
+            return None                     # outside what the interval log covers
+        return sum(max(0.0, min(b, e) - max(a, s0)) * bps / 8 for s0, e, bps in segs)
+
+    worst, viol, n, i = 0.0, 0, 0, 0
+    for j in range(len(samples)):
+        while samples[j]["t"] - samples[i]["t"] > 1.25:    # windows of ~1 s (0.95–1.25)
+            i += 1
+        if samples[j]["t"] - samples[i]["t"] < 0.95:
+            continue
+        a, b = samples[i]["t"], samples[j]["t"]
+        cap = capacity_bytes(a, b)
+        if cap is None or cap < 20 * 1514:
+            continue
+        got = samples[j]["tx_bytes"] - samples[i]["tx_bytes"]
+        n += 1
+        worst = max(worst, got / cap)
+        viol += got > cap * (1 + CAPACITY_TOLERANCE) + 1514
+    return {"windows": n, "max_ratio": worst, "violations": viol}
+
+
 # ---------------------------------------------------------------- data-path verification
 def _find_number(obj: Any, names: tuple[str, ...]) -> float | None:
     """First numeric value under any of `names`, searching nested dicts depth-first."""
@@ -309,9 +364,17 @@ def verify_path(run_dir: Path, counters: dict[str, dict[str, int]]) -> dict[str,
                 "capacity_violations": viol, "capacity_violations_strict": viol_strict,
                 "max_bytes_over_capacity": worst, "max_at_interval": worst_i,
                 "busy_intervals": len(busy)})
+    samples = []
+    sp = run_dir / "netem-samples.jsonl"
+    if sp.is_file():
+        for line in sp.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                samples.append(json.loads(line))
+    res["per_second"] = per_second_check(samples, up)
+    ps_viol = res["per_second"].get("violations", 0)
     res["bytes_ok"] = bytes_ok
-    res["capacity_ok"] = viol == 0
-    res["ok"] = bytes_ok and viol == 0
+    res["capacity_ok"] = viol == 0 and ps_viol == 0
+    res["ok"] = bytes_ok and res["capacity_ok"]
     return res
 
 
@@ -415,6 +478,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> dict[str, Any]:
         if up.returncode != 0:
             raise StackError(explain_compose_error(up_out))
         rec["up_s"] = round(time.monotonic() - t0, 1)
+        start_sampler(stack, args.run_id)
         say(f"all services started after {rec['up_s']} s; the device is running")
         last_status = time.monotonic()
         while True:
@@ -552,7 +616,10 @@ def main(argv: list[str] | None = None) -> int:
             f" up, device sent {pc['device_zenoh_bytes'] / 1e6:.3f} MB over Zenoh "
             f"(ratio {pc['bytes_ratio']:.3f}); capacity: {pc['capacity_violations']} of "
             f"{pc['capacity_intervals_checked']} intervals above +5 %, max "
-            f"{pc['max_bytes_over_capacity']:.3f}× (busy intervals {pc['busy_intervals']})")
+            f"{pc['max_bytes_over_capacity']:.3f}× (busy intervals {pc['busy_intervals']}); "
+            f"per second: {pc['per_second'].get('violations', 0)} of "
+            f"{pc['per_second'].get('windows', 0)} 1-s windows above +5 %, max "
+            f"{pc['per_second'].get('max_ratio', 0):.3f}×")
     else:
         say(f"data path: not verified ({pc.get('reason') or pc.get('device_bytes_source')})")
     if rec.get("left_running"):

@@ -5,7 +5,8 @@ One compose run — evaluation, netem (foot3, the trace with an outage at 1.8 s,
 the device's keyframes were uploaded and all acknowledged, ATE is finite and ≤ 0.1 m, the
 report and the .rrd were written, the data crossed netem (its shaped interface's TCP payload
 bytes match the device's Zenoh bytes within 5 %, no trace interval carried more than the
-capacity + 5 %), and nothing is left running. Without Docker the test runs the in-process
+capacity + 5 %, and neither did any 1-s window of netem's egress counters, sampled
+independently), and nothing is left running. Without Docker the test runs the in-process
 path instead, checks it, and then skips with the reason — never a silent pass.
 """
 
@@ -101,6 +102,7 @@ def test_smoke_compose(tmp_path: Path) -> None:
     assert pc["device_zenoh_bytes"] and pc["device_zenoh_bytes"] > 0, pc
     assert abs(pc["bytes_ratio"] - 1.0) <= 0.05, pc
     assert pc["capacity_intervals_checked"] > 0 and pc["capacity_violations"] == 0, pc
+    assert pc["per_second"].get("violations", 0) == 0, pc
     # nothing left running
     label = f"label=com.docker.compose.project={stack['project']}"
     ps = subprocess.run(["docker", "ps", "-aq", "--filter", label], capture_output=True,
@@ -129,4 +131,6 @@ def test_compose_path_probe_saturated(tmp_path: Path) -> None:
     assert abs(pc["bytes_ratio"] - 1.0) <= 0.05, pc
     assert pc["busy_intervals"] >= 2, pc            # the link really was the bottleneck
     assert pc["capacity_violations"] == 0, pc
+    # independent 1-s samples of netem's egress counters vs the capacity it applied
+    assert pc["per_second"]["windows"] >= 3 and pc["per_second"]["violations"] == 0, pc
     assert stack["left_running"] == [], stack["left_running"]
