@@ -31,6 +31,8 @@ def register(subparsers: Any) -> None:
                     help="restrict/replace the sequences (e.g. euroc-micro)")
     ps.add_argument("--policies", nargs="+", default=None, metavar="P",
                     help="restrict the policies")
+    ps.add_argument("--constraints", nargs="+", default=None, metavar="C",
+                    help="restrict the upload constraints: unlimited, 80 (Mbit/s), foot1, 0.5")
     ps.add_argument("--max-frames", type=int, default=None,
                     help="play only the first N frames (a reduced run; reported separately)")
     ps.add_argument("--edge", choices=("none", "inproc"), default=None,
@@ -108,7 +110,8 @@ def _sweep(args: argparse.Namespace) -> int:
         raise ValueError(f"sweep {sweep.name} runs through the compose testbed; --edge does "
                          "not apply")
     specs = sweep.expand(args.trials, tuple(args.sequences) if args.sequences else None,
-                         tuple(args.policies) if args.policies else None, args.max_frames, edge)
+                         tuple(args.policies) if args.policies else None, args.max_frames, edge,
+                         tuple(args.constraints) if args.constraints else None)
     db = _db(args.db)
     if args.dry_run:
         with ResultsStore(db) as st:

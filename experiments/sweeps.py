@@ -84,6 +84,14 @@ class Constraint:
         return str(self.trace)
 
 
+    @property
+    def short(self) -> str:
+        """CLI name: unlimited, 0.5 (fraction), 80 (Mbit/s), foot1."""
+        if self.kind == "unlimited":
+            return "unlimited"
+        return str(self.trace) if self.kind == "trace" else f"{self.value:g}"
+
+
 UNLIMITED = Constraint("unlimited")
 
 
@@ -172,7 +180,8 @@ class Sweep:
 
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
                policies: tuple[str, ...] | None = None, max_frames: int | None = None,
-               edge: str | None = None) -> list[RunSpec]:
+               edge: str | None = None, constraints: tuple[str, ...] | None = None
+               ) -> list[RunSpec]:
         """All run specs, ordered trial-major (every cell gets trial 0 before any trial 1), so
         a partial sweep covers all cells with few trials first. Duplicate keys removed."""
         n = self.trials if trials is None else trials
@@ -186,7 +195,13 @@ class Sweep:
                              f"(known: {', '.join(ALL_POLICIES)})")
         if not seqs or not pols:
             raise ValueError(f"sweep {self.name}: no sequences or policies selected")
-        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge)]
+        cons = self.constraints
+        if constraints:
+            cons = tuple(c for c in self.constraints if c.short in constraints)
+            if len(cons) != len(set(constraints)):
+                raise ValueError(f"sweep {self.name}: constraints {list(constraints)} not all "
+                                 f"in {[c.short for c in self.constraints]}")
+        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge, cons)]
         out: list[RunSpec] = []
         seen: set[str] = set()
         for trial in range(n):
@@ -198,12 +213,12 @@ class Sweep:
         return out
 
     def _cells(self, seqs: tuple[str, ...], pols: tuple[str, ...], max_frames: int | None,
-               edge: str) -> list[RunSpec]:
+               edge: str, cons: tuple[Constraint, ...]) -> list[RunSpec]:
         cells = []
         for seq in seqs:
             for ms in self.modes:
                 for l_loc in self.l_locs or (ms.l_loc,):
-                    for con in self.constraints:
+                    for con in cons:
                         for pol in pols:
                             cells.append(self._spec(seq, ms, l_loc, con, pol, max_frames, edge))
         return cells
