@@ -192,3 +192,12 @@ def test_timeouts_kill_the_run_and_are_recorded(tmp_path: Path) -> None:
     with ResultsStore(db) as st:
         assert st.get_run(spec.key)["status"] == "incomplete"
         assert "timed out" in st.get_run(spec.key)["extra"]["error"]
+
+
+def test_constraint_filter() -> None:
+    f5 = get_sweep("fig5").expand(trials=1, constraints=("80", "40"))
+    assert sorted({s.constraint.value for s in f5}) == [40, 80] and len(f5) == 8
+    assert {s.constraint.trace for s in get_sweep("fig6").expand(
+        trials=1, constraints=("foot3",))} == {"foot3"}
+    with pytest.raises(ValueError, match="constraints"):
+        get_sweep("fig5").expand(constraints=("33",))
