@@ -12,8 +12,9 @@
 # (host folders), PROBE=1 (data-path probe instead of SLAM), NO_DOCKER=1 (in-process path).
 # Steps: check the names, build missing images (make images), render the sequence if it is not
 # cached, run the stack (scripts/stack.py), print results/<run-id>/ and the headline table.
-# Without a Docker engine it runs the in-process path (`adaptslam run --edge inproc`) instead
-# and says why. Exit: 0 ok, 1 run failed (partial results kept, marked INCOMPLETE), 2 bad input.
+# Without a Docker engine it stops with one clear message (exit 3); NO_DOCKER=1 runs the
+# in-process path (`adaptslam run --edge inproc`) instead. Exit: 0 ok, 1 run failed (partial
+# results kept, marked INCOMPLETE), 2 bad input, 3 no Docker engine.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 project=$(pwd)
@@ -64,8 +65,11 @@ elif ! docker info >/dev/null 2>&1; then why="the Docker engine is not reachable
 elif ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev/null 2>&1; then
   why="neither \`docker compose\` nor \`docker-compose\` is installed"
 fi
+if [ -n "$why" ] && [ "${NO_DOCKER:-0}" != 1 ]; then
+  die "containers unavailable ($why); nothing was run. Start the Docker engine, or run the in-process path (same trace applied to message delivery, no containers) with NO_DOCKER=1" 3
+fi
 if [ -n "$why" ]; then
-  say "containers unavailable ($why): running the in-process path instead" \
+  say "running the in-process path ($why)" \
       "(adaptslam run --edge inproc, same trace applied to message delivery)"
   mkdir -p "$run_dir"
   "$BIN/adaptslam" run --sequence "$SEQUENCE" --policy "$POLICY" --mode "$MODE" --edge inproc \
