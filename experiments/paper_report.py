@@ -197,7 +197,10 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     metric = cl.LATENCY_METRIC if sweep.name == "table1" else "ate_rmse"
     unit = "ms" if sweep.name == "table1" else "m"
     max_frames, edge, rev = variant
-    L = [f"## {sweep.title}", "", f"Sweep `{sweep.name}` ({sweep.role} policy; {sweep.notes}); "
+    label = ("full sequences" if max_frames is None else f"first {max_frames} frames") + (
+        ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}")
+    L = [f"## {sweep.title} — {label}", "",
+         f"Sweep `{sweep.name}` ({sweep.role} policy; {sweep.notes}); "
          f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
                                      f"**first {max_frames} frames only (reduced run)**") + ".",
          ""]
