@@ -35,7 +35,7 @@ lint: setup  ## ruff
 	@$(BIN)/ruff check .
 
 bench: setup  ## benchmarks (print measured ratios)
-	@for b in selection device netem evaluation; do echo "== bench $$b"; $(BIN)/adaptslam bench $$b --json || exit 1; done
+	@for b in selection device sequences edge netem evaluation; do echo "== bench $$b"; $(BIN)/adaptslam bench $$b --json || exit 1; done
 
 run-trace: setup  ## the main job: TRACE=foot1 SEQUENCE=V102 POLICY=adaptslam MODE=stereo
 	@for t in $(TRACES); do scripts/run-trace.sh "$$t" "$(SEQUENCE)" "$(POLICY)" "$(MODE)" || exit 1; done
