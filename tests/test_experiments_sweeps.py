@@ -176,7 +176,7 @@ def test_tiny_real_sweep_resumes(tmp_path: Path) -> None:
 def test_fig6_without_the_testbed_fails_clearly(tmp_path: Path) -> None:
     why = runner.compose_available()
     if why is None:
-        pytest.skip("the compose testbed is present here; fig6 runs for real")
+        pytest.skip("the compose testbed is present here: the unavailable path cannot be shown")
     specs = get_sweep("fig6").expand(trials=1)
     with pytest.raises(runner.SweepUnavailableError, match="compose testbed cannot run"):
         runner.run_specs(specs, tmp_path / "r.sqlite", tmp_path / "runs", progress=False)
