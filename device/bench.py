@@ -205,7 +205,9 @@ def _ratio(a: dict, b: dict) -> float | None:
 def run(args: Any) -> dict[str, Any]:
     """The benchmark (see module doc); `args.quick` = small sizes."""
     quick = bool(getattr(args, "quick", False))
-    cfg = load_config(None, ["run.n_features=1000"])
+    cfg = load_config(None, ["run.n_features=1000"] + (
+        # brute force is exhaustive: cap it in quick mode (above the cap it reports an error)
+        ["selection.bruteforce_max_combinations=20000"] if quick else []))
     out: dict[str, Any] = {"load_avg_1m_start": os.getloadavg()[0], "quick": quick}
     micro, _ = _sequence("euroc-micro")
     out["tracking"] = {"euroc-micro": tracking_fps(micro, 40 if quick else 95, cfg)}
@@ -214,7 +216,7 @@ def run(args: Any) -> dict[str, Any]:
         out["tracking"][rname] = tracking_fps(render, 100 if quick else 300, cfg)
     out["pose_only"] = pose_only_cost(5 if quick else 20)
     src, sname = (render, rname) if rname != "synthetic" else _sequence("V101")
-    frames, start = (120, 480) if quick else (400, 400)     # a moving part of V102/V101
+    frames, start = (80, 480) if quick else (400, 400)      # a moving part of V102/V101
     if sname == "synthetic":
         start = 0
         from device.synthetic import SyntheticSequence
