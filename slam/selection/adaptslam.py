@@ -12,10 +12,11 @@ gauge: the oldest on-edge keyframe, or, when nothing is on the edge yet, the old
 that fits the budget (then uploaded first). On-edge keyframes not connected to the gauge
 within K_g,edge are left out of the objective. Candidates are added by the budgeted top-h
 greedy (marginal log det gain per byte, best-single check; see greedy.py) among those that
-are adjacent to the current set; candidates with no path to the map cannot be valued by the
-objective and are not uploaded. With a large map, on-edge keyframes that touch no candidate
-are first eliminated exactly (Schur complement onto the map's boundary), so the per-step cost
-no longer grows with the size of K_g,edge.
+are adjacent to the current set. Candidates with no path to the map cannot be valued by that
+objective: each such component is then selected as its own map (gauge = its oldest keyframe)
+with the budget that is left, so budget never idles while keyframes wait. With a large map,
+on-edge keyframes that touch no candidate are first eliminated exactly (Schur complement
+onto the map's boundary), so the per-step cost no longer grows with the size of K_g,edge.
 """
 
 from __future__ import annotations
@@ -86,8 +87,23 @@ class Policy:
                       on_edge: Sequence[int], sizes: Mapping[int, int],
                       budget_bytes: float) -> list[int]:
         cands, edge = validate_upload(graph, candidates, on_edge, sizes, budget_bytes)
-        return budgeted_upload(graph, cands, edge, sizes, float(budget_bytes), H=self.H,
-                               l_thr=self.l_thr, mode=self.reuse)
+        left = float(budget_bytes)
+        chosen: list[int] = []
+        # Problem 2 on the map's component first; candidates with no path to it (a new map
+        # segment after tracking loss, say) cannot be valued by that objective, so each such
+        # component is then treated as its own map anchored on its oldest keyframe, while
+        # budget remains — budget is not left idle while keyframes wait.
+        while cands:
+            more = budgeted_upload(graph, cands, edge, sizes, left, H=self.H,
+                                   l_thr=self.l_thr, mode=self.reuse)
+            if not more:
+                break
+            chosen += more
+            left -= sum(sizes[c] for c in more)
+            reached = graph.component([*edge, *chosen], cands)
+            cands = [c for c in cands if c not in reached]
+            edge = []
+        return chosen
 
 
 def upload_problem(graph: PoseGraph, cands: list[int], edge: list[int],
