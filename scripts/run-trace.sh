@@ -6,7 +6,7 @@
 #     POLICY    adaptslam random drop_oldest orbbuf          room1, room6 (rendered if absent)
 #               bruteforce orbslam3                           MODE      stereo | stereo-inertial
 #
-# Environment: LINK_SCALE (share of the trace for SLAM, default 0.01), TIME_SCALE (default 0.25: this Python device tracks at ~4-10 fps, see docs),
+# Environment: LINK_SCALE (share of the trace for SLAM, default 0.01), TIME_SCALE (default 0.1: this Python device tracks at 3-10 fps and local BA stalls tracking),
 # DELAY_MS (one-way, default 20), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
 # RUN_TIMEOUT_S (default 3600), ADAPTSLAM_SHARED / ADAPTSLAM_CACHE / ADAPTSLAM_RESULTS
 # (host folders), PROBE=1 (data-path probe instead of SLAM), NO_DOCKER=1 (in-process path).
@@ -28,7 +28,7 @@ BIN=$project/.venv/bin
 export ADAPTSLAM_SHARED=${ADAPTSLAM_SHARED:-$(cd "$project/.." && pwd)/shared}
 export ADAPTSLAM_CACHE=${ADAPTSLAM_CACHE:-$project/data}
 export ADAPTSLAM_RESULTS=${ADAPTSLAM_RESULTS:-$project/results}
-LINK_SCALE=${LINK_SCALE:-0.01} TIME_SCALE=${TIME_SCALE:-0.25} DELAY_MS=${DELAY_MS:-20}
+LINK_SCALE=${LINK_SCALE:-0.01} TIME_SCALE=${TIME_SCALE:-0.1} DELAY_MS=${DELAY_MS:-20}
 
 # ---- 1. names (one clear line each, exit 2)
 err=$("$BIN/adaptslam" traces info "$TRACE" 2>&1 >/dev/null) ||
