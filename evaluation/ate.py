@@ -24,6 +24,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from sequences.trajectory import quat_to_rotmat
+
 Align = Literal["se3", "sim3", "none"]
 
 
@@ -161,22 +163,7 @@ def _stats(err: np.ndarray, unit: str = "m") -> dict[str, float]:
     }
 
 
-def quat_to_rot(q_wxyz: np.ndarray) -> np.ndarray:
-    """(N,4) unit quaternions w,x,y,z -> (N,3,3) rotation matrices (normalised first)."""
-    q = np.asarray(q_wxyz, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+quat_to_rot = quat_to_rotmat  # (..., 4) wxyz -> (..., 3, 3); one implementation, in sequences
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
