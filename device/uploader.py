@@ -388,6 +388,7 @@ class Uploader:
             s = self.stats
             return {"uploaded": len(self.acked), "keyframes": len(self._kfs),
                     "in_flight": len(self.in_flight), "sent_msgs": s.sent_msgs,
+                    "endpoint_sent_bytes": self.ep.stats().get("sent_bytes"),
                     "sent_bytes": s.sent_bytes, "resent": s.resent,
                     "retx_timeouts": s.retx_timeouts, "acks": s.acks,
                     "maps_merged": s.maps_merged, "map_version": self.map_version,

@@ -286,7 +286,8 @@ def _find_number(obj: Any, names: tuple[str, ...]) -> float | None:
 
 def device_zenoh_bytes(run_dir: Path) -> tuple[float | None, str]:
     """Zenoh payload bytes the device reports having sent on the data session, and where from:
-    probe-send.json, else the device's summary.json (the data endpoint's `sent_bytes`), else
+    probe-send.json, else the device's summary.json (the data endpoint's `endpoint_sent_bytes`:
+    keyframes and heartbeats; older summaries: the uploader's keyframe `sent_bytes`), else
     the sum of its "bytes" telemetry (direction up)."""
     probe = run_dir / "probe-send.json"
     if probe.is_file():
@@ -294,7 +295,9 @@ def device_zenoh_bytes(run_dir: Path) -> tuple[float | None, str]:
     for p in (run_dir / "device" / "summary.json", run_dir / "summary.json"):
         if p.is_file():
             try:
-                v = _find_number(json.loads(p.read_text()), ("sent_bytes", "zenoh_sent_bytes"))
+                # every byte published on the data session (keyframes + map-ack heartbeats)
+                v = _find_number(json.loads(p.read_text()),
+                                 ("endpoint_sent_bytes", "sent_bytes", "zenoh_sent_bytes"))
             except (json.JSONDecodeError, OSError):
                 v = None
             if v is not None:
