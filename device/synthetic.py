@@ -17,6 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from sequences.calibration import ImuNoise, OrbSettings
 from slam.camera import rotation_to_quat_wxyz, so3_exp, so3_log
 
 T_B_C = np.array([[0.0, 0.0, 1.0, 0.0],     # camera z (forward) = body x
@@ -62,30 +63,14 @@ class _Rect:
 
 
 @dataclass
-class _Noise:
-    gyro_noise: float = 1.7e-4
-    acc_noise: float = 2.0e-3
-    gyro_walk: float = 1.9393e-5
-    acc_walk: float = 3.0e-3
-    rate_hz: float = 200.0
-
-
-@dataclass
-class _Orb:
-    n_features: int = 1000
-    scale_factor: float = 1.2
-    n_levels: int = 8
-    ini_th_fast: int = 20
-    min_th_fast: int = 7
-
-
-@dataclass
 class _Calib:
     width: int
     height: int
     rect: _Rect
-    imu: _Noise = field(default_factory=_Noise)
-    orb: _Orb = field(default_factory=_Orb)
+    imu: ImuNoise = field(default_factory=lambda: ImuNoise(
+        gyro_noise=1.7e-4, acc_noise=2.0e-3, gyro_walk=1.9393e-5, acc_walk=3.0e-3,
+        rate_hz=200.0))
+    orb: OrbSettings = field(default_factory=lambda: OrbSettings(n_features=1000))
     camera_rate_hz: float = 20.0
 
     def rectify(self) -> _Rect:
