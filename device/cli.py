@@ -97,7 +97,8 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any) -> tuple[Any, list[Any]]
     up = Uploader(ep, info, device_id=z.device_id, window_s=cfg.upload.window_s,
                   share=cfg.link.share, budget=cfg.upload.budget,
                   policy_name=cfg.upload.policy, selection_cfg=cfg.selection,
-                  inertial=cfg.run.mode == "stereo-inertial", telemetry=telemetry)
+                  inertial=cfg.run.mode == "stereo-inertial", telemetry=telemetry,
+                  time_scale=cfg.link.time_scale)
     return up, close
 
 

@@ -8,7 +8,8 @@
     poll_map() -> [(kf_id, T_w_c)] optimised poses merged since the last poll (K_g,user)
     close()
 
-Every window Δt: D = capacity × Δt × share (bytes).
+Every window Δt: D = capacity × Δt × share (bytes). Δt is sequence time; with a wall-clock link
+(netem) and a time-scale s, the window lasts Δt / s wall seconds, and D uses that.
   --budget oracle:    capacity = the link's current raw capacity (`Endpoint.capacity_bps()`:
                       the in-process link's trace, or netem's `control/netem/capacity`).
   --budget estimated: D = r̂ × Δt with r̂ the device's own delivery-rate estimate (what it
@@ -146,18 +147,24 @@ class Uploader:
                  policy: Any = None, policy_name: str = "adaptslam", selection_cfg: Any = None,
                  inertial: bool = False, telemetry: TelemetrySink | None = None,
                  clock: Callable[[], float] | None = None, retx_s: float | None = None,
-                 ewma_alpha: float = 0.25):
+                 ewma_alpha: float = 0.25, time_scale: float = 1.0):
         from slam.uncertainty import PoseGraph
 
         if budget not in ("oracle", "estimated"):
             raise ValueError(f"budget {budget!r}: expected oracle or estimated")
         if window_s <= 0 or not 0 < share <= 1:
             raise ValueError("window_s must be > 0 and share in (0, 1]")
+        if time_scale <= 0:
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
         if policy is None:
             from slam.selection.base import get_policy
             policy = get_policy(policy_name, selection_cfg)
         self.ep, self.cam, self.dev = endpoint, camera, keys.check_device_id(device_id)
         self.window_s, self.share, self.budget = window_s, share, budget
+        # Windows run in sequence time; the oracle capacity (netem) and the estimated rate (wall
+        # clock) are per wall second. A window of Δt sequence seconds lasts Δt / time_scale
+        # wall seconds (link.time_scale; 1 where the link itself runs in sequence time).
+        self.wall_window_s = window_s / time_scale
         self.policy, self.inertial = policy, inertial
         self.tel = telemetry or NullSink()
         if clock is None:   # wall clock since construction (acks arrive between ticks)
@@ -238,10 +245,10 @@ class Uploader:
     def _budget(self) -> tuple[float, float | None]:
         cap = self.ep.capacity_bps()
         if self.budget == "oracle":
-            return (cap or 0.0) * self.window_s * self.share / 8.0, cap
+            return (cap or 0.0) * self.wall_window_s * self.share / 8.0, cap
         if self._rate is None:
             return 0.0, cap
-        return self._rate * self.window_s, cap
+        return self._rate * self.wall_window_s, cap
 
     def _window(self, t: float) -> None:
         with self._lock:

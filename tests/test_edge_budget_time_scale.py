@@ -1,0 +1,36 @@
+"""The oracle budget under a time-scale: windows are sequence time, the link's capacity is per
+wall second, so a window of Δt sequence seconds carries capacity × Δt / s × share bytes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from edge_helpers import micro_camera
+
+from device.uploader import Uploader
+from traces import Trace
+from wire.inproc import InProcLink
+from wire.telemetry import ListSink
+
+
+@pytest.mark.parametrize("time_scale", [1.0, 0.25, 0.1])
+def test_oracle_budget_covers_the_wall_time_of_a_window(time_scale: float) -> None:
+    mbps = 8.0                                   # 1 MB/s per wall second
+    trace = Trace(np.array([1000.0]), np.array([mbps * 1e6]), loop=True)
+    link = InProcLink(trace, None, 1.0, 0.0, 10_000_000)
+    sink = ListSink()
+    up = Uploader(link.device, micro_camera(), window_s=1.0, share=0.5, budget="oracle",
+                  telemetry=sink, clock=lambda: 0.0, time_scale=time_scale)
+    up.tick(0.0)
+    up.tick(1.0)
+    budgets = [r for r in sink.records if r.kind == "budget"]
+    assert budgets, "no budget telemetry"
+    d_bytes = budgets[-1].payload["D_bytes"]
+    assert d_bytes == pytest.approx(1e6 * 0.5 / time_scale)
+
+
+def test_bad_time_scale_is_rejected() -> None:
+    trace = Trace(np.array([10.0]), np.array([1e6]), loop=True)
+    link = InProcLink(trace, None, 1.0, 0.0, 1_000_000)
+    with pytest.raises(ValueError, match="time_scale"):
+        Uploader(link.device, micro_camera(), time_scale=0.0)
