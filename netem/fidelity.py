@@ -98,7 +98,7 @@ def read_records(log: Path, direction: str = "up") -> list[dict[str, Any]]:
     if not log.exists():
         return []
     recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    return [r for r in recs if r["direction"] == direction]
+    return [r for r in recs if r.get("direction") == direction]
 
 
 def evaluate_intervals(records: list[dict[str, Any]], trace: Trace, share: float,
@@ -249,7 +249,13 @@ def measure_zenoh(topo: Topology, trace_name: str, share: float, delay_ms: float
     trace_bytes = share * trace.bytes_between(a_wall - w0, b_wall - w0)
     expected = trace_bytes * TCP_PAYLOAD_SHARE / (msg_bytes + ZENOH_MSG_OVERHEAD)
     egress = sum(r["bytes"] for r in recs)
+    tcp = next((json.loads(line) for line in log.read_text().splitlines()
+                if '"tcp_egress"' in line and '"dir": "up"' in line), {})
+    uniq = tcp.get("unique_payload_bytes")
     return {
+        "zenoh_app_over_unique_tcp_payload": len(arr) * msg_bytes / uniq if uniq else None,
+        "zenoh_retransmitted_fraction": (tcp["dup_payload_bytes"] / tcp["tcp_payload_bytes"]
+                                         if tcp.get("tcp_payload_bytes") else None),
         "zenoh_msgs_per_s": n / (b_wall - a_wall), "zenoh_expected_msgs_per_s":
             expected / (b_wall - a_wall),
         "zenoh_rate_err_pct": (n / expected - 1.0) * 100.0 if expected > 0 else None,

@@ -30,6 +30,7 @@ from typing import Any
 
 from netem import delay as nfq
 from netem import tc
+from netem.egress_count import EgressCounter
 from netem.schedule import DirectionSchedule, RateChange, TraceClock, next_wake_wall
 from traces import Trace
 
@@ -119,6 +120,7 @@ class Router:
         self.tc_errors = 0
         self.records = 0
         self._sirq_prev = _softirq_s()
+        self.egress: dict[str, EgressCounter] = {}   # direction -> TCP retransmission counter
 
     # ------------------------------------------------------------------ setup
     def start(self) -> None:
@@ -142,6 +144,11 @@ class Router:
             self._log_f = s.interval_log.open("a", buffering=1)
         self.batch = tc.TcBatch()
         self._install_shapers()
+        for d in self.dirs:   # new vs retransmitted TCP payload after the shaper
+            try:
+                self.egress[d.name] = EgressCounter(d.dev)
+            except OSError as e:
+                self.log(f"no TCP egress accounting on {d.dev}: {e}")
         if self.path == "nfqueue" and (s.delay_ms > 0 or s.loss > 0):
             self._start_delay_stage()
         for dev in (s.dev_if, s.edge_if):
@@ -450,6 +457,12 @@ class Router:
                 if not before:
                     with contextlib.suppress(OSError):
                         tc.set_forwarding(dev, False)
+        for name, ec in self.egress.items():
+            rec = {"record": "tcp_egress", "dir": name, "ifname": ec.ifname, **ec.stop()}
+            self.log(f"{name}: TCP payload {rec['tcp_payload_bytes']} B, of which "
+                     f"{rec['dup_payload_bytes']} B retransmitted duplicates")
+            if self._log_f is not None:
+                self._log_f.write(json.dumps(rec) + "\n")
         for d in self.dirs:
             tc.remove_shaper(d.dev)
         if self.batch is not None:

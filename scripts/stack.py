@@ -40,6 +40,7 @@ SERVICES = ("evaluation", "netem", "edge", "device")
 FRAME_OVERHEAD_B = 66          # Ethernet 14 + IPv4 20 + TCP 20 + timestamps option 12
 CAPACITY_TOLERANCE = 0.05      # issue 8: throughput never above capacity + 5 %
 BYTES_TOLERANCE = 0.05         # issue 8: netem bytes ≈ device bytes within 5 %
+RATE_CHANGE_GRACE_S = 0.05     # a tc rate change takes effect within this after its interval
 
 
 def say(msg: str) -> None:
@@ -247,12 +248,22 @@ def per_second_check(samples: list[dict[str, float]], up: list[dict[str, Any]]
     if len(samples) < 10 or not segs:
         return {"windows": 0}
 
+    # a rate change reaches the kernel a little after the interval's counters were sampled
+    # (the tc batch write); for RATE_CHANGE_GRACE_S after a rate DROP the previous, higher
+    # rate is allowed in the violation test (`max_ratio` is the strict integral)
+    drops = [(s0, min(e, s0 + RATE_CHANGE_GRACE_S), segs[i - 1][2] - bps)
+             for i, (s0, e, bps) in enumerate(segs) if i and segs[i - 1][2] > bps]
+
     def capacity_bytes(a: float, b: float) -> float | None:
         if a < segs[0][0] or b > segs[-1][1]:
             return None                     # outside what the interval log covers
         return sum(max(0.0, min(b, e) - max(a, s0)) * bps / 8 for s0, e, bps in segs)
 
+    def grace_bytes(a: float, b: float) -> float:
+        return sum(max(0.0, min(b, e) - max(a, s0)) * d / 8 for s0, e, d in drops)
+
     worst, viol, n, i = 0.0, 0, 0, 0
+    worst_windows: list[dict[str, float]] = []
     for j in range(len(samples)):
         while samples[j]["t"] - samples[i]["t"] > 1.25:    # windows of ~1 s (0.95–1.25)
             i += 1
@@ -265,8 +276,15 @@ def per_second_check(samples: list[dict[str, float]], up: list[dict[str, Any]]
         got = samples[j]["tx_bytes"] - samples[i]["tx_bytes"]
         n += 1
         worst = max(worst, got / cap)
-        viol += got > cap * (1 + CAPACITY_TOLERANCE) + 1514
-    return {"windows": n, "max_ratio": worst, "violations": viol}
+        # allowance: 5 %, one frame of packet granularity, and the HTB bucket (netem/tc.py:
+        # burst = 1 ms of traffic, at least two frames), which may drain at once after idle
+        burst = max(2 * 1514, max(bps for _, _, bps in segs) / 8 * 1e-3)
+        if got > (cap + grace_bytes(a, b)) * (1 + CAPACITY_TOLERANCE) + 1514 + burst:
+            viol += 1
+            worst_windows.append({"t0": round(a, 3), "t1": round(b, 3), "bytes": got,
+                                  "capacity_bytes": round(cap), "ratio": round(got / cap, 4)})
+    return {"windows": n, "max_ratio": worst, "violations": viol,
+            "violating_windows": worst_windows[:10]}
 
 
 # ---------------------------------------------------------------- data-path verification
@@ -330,6 +348,8 @@ def verify_path(run_dir: Path, counters: dict[str, dict[str, int]]) -> dict[str,
             except json.JSONDecodeError:
                 continue
     up = [r for r in rows if r.get("direction") == "up"]
+    egress = next((r for r in rows if r.get("record") == "tcp_egress" and r.get("dir") == "up"),
+                  None)
     res["intervals"] = len(up)
     if not up:
         res["reason"] = "no netem interval log (netem-intervals.jsonl) with uplink rows"
@@ -344,9 +364,18 @@ def verify_path(run_dir: Path, counters: dict[str, dict[str, int]]) -> dict[str,
                 "netem_up_payload_bytes": payload, "device_zenoh_bytes": dev_b,
                 "device_bytes_source": src})
     bytes_ok = False
+    if egress is not None:
+        # TCP retransmissions cross the shaped interface twice; the stream the edge received
+        # is the payload seen for the first time (netem.egress_count's scoreboard)
+        res["netem_up_dup_payload_bytes"] = egress["dup_payload_bytes"]
+        res["netem_up_unique_payload_bytes"] = egress["unique_payload_bytes"]
+        res["retransmitted_fraction"] = (egress["dup_payload_bytes"]
+                                         / max(1, egress["tcp_payload_bytes"]))
     if dev_b:
-        res["bytes_ratio"] = payload / dev_b
-        bytes_ok = abs(payload / dev_b - 1.0) <= BYTES_TOLERANCE
+        res["bytes_ratio_with_retransmissions"] = payload / dev_b
+        unique = egress["unique_payload_bytes"] if egress is not None else payload
+        res["bytes_ratio"] = unique / dev_b
+        bytes_ok = abs(unique / dev_b - 1.0) <= BYTES_TOLERANCE
     # capacity: per interval, delivered vs applied (allowance: one full frame per interval
     # for packet granularity at the interval edges; the strict ratio is reported too)
     worst, worst_i, viol, viol_strict, checked = 0.0, None, 0, 0, 0
@@ -430,7 +459,7 @@ def _uplink_so_far(run_dir: Path) -> tuple[int, float]:
         return 0, 0.0
     n, b = 0, 0.0
     for line in p.read_text().splitlines():
-        if '"up"' in line:
+        if '"up"' in line and '"record"' not in line:
             with_b = re.search(r'"bytes": (\d+)', line)
             n += 1
             b += float(with_b.group(1)) if with_b else 0.0

@@ -207,3 +207,6 @@ def test_zenoh_block_bytes_cross_the_router(topo: Topology, tmp_path: Path) -> N
     assert res["zenoh_lost"] == 0 and res["zenoh_in_order"]
     assert abs(res["zenoh_rate_err_pct"]) < 3.0
     assert 0.94 <= res["zenoh_app_over_egress_bytes"] <= 0.965
+    # the stream the receiver got (TCP payload first seen after the shaper) is the app's
+    # bytes plus Zenoh's framing (< 1 % at 10 kB messages)
+    assert 0.99 <= res["zenoh_app_over_unique_tcp_payload"] <= 1.0, res
