@@ -77,6 +77,9 @@ class UploadConfig:
     window_s: float = 1.0
     budget: Literal["oracle", "estimated"] = "oracle"
     policy: str = "adaptslam"
+    # Fig. 4: upload only this fraction of all keyframe bytes created so far (cumulative, so a
+    # keyframe passed over stays a candidate); the link's capacity is then not the limit
+    kf_fraction: float | None = None
 
 
 @dataclass
@@ -92,6 +95,7 @@ class RunConfig:
     max_frames: int | None = None
     seed: int = 0
     local_mapping_thread: bool = True   # local mapping in its own thread (False: inline)
+    local_ba_process: bool = True       # with the thread: GTSAM local BA in a worker process
     ba_iterations: int = 10              # LM iterations of one local BA
     imu_max_gap_s: float = 0.05          # longer IMU gaps drop the IMU link (counted)
     vi_init_s: float = 1.0               # visual-only this long, then VI initialisation
@@ -153,6 +157,8 @@ def _check_ranges(cfg: Config) -> None:
         (0 <= lk.loss < 1, "link.loss must be in [0, 1)"),
         (lk.queue_ms > 0, "link.queue_ms must be > 0"),
         (up.window_s > 0, "upload.window_s must be > 0"),
+        (up.kf_fraction is None or 0 < up.kf_fraction <= 1,
+         "upload.kf_fraction must be in (0, 1] (or unset)"),
         (up.budget in BUDGET_SOURCES, f"upload.budget must be one of {BUDGET_SOURCES}"),
         (up.policy in LOCAL_POLICIES, f"upload.policy must be one of {LOCAL_POLICIES}"),
         (run.mode in MODES, f"run.mode must be one of {MODES}"),

@@ -98,7 +98,8 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any) -> tuple[Any, list[Any]]
                   share=cfg.link.share, budget=cfg.upload.budget,
                   policy_name=cfg.upload.policy, selection_cfg=cfg.selection,
                   inertial=cfg.run.mode == "stereo-inertial", telemetry=telemetry,
-                  time_scale=cfg.link.time_scale)
+                  time_scale=cfg.link.time_scale,
+                  kf_fraction=cfg.upload.kf_fraction)
     return up, close
 
 

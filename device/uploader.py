@@ -8,8 +8,11 @@
     poll_map() -> [(kf_id, T_w_c)] optimised poses merged since the last poll (K_g,user)
     close()
 
-Every window Δt: D = capacity × Δt × share (bytes). Δt is sequence time; with a wall-clock link
-(netem) and a time-scale s, the window lasts Δt / s wall seconds, and D uses that.
+Every window Δt: D = capacity × Δt × share (bytes). With `kf_fraction` f (Fig. 4: "half of
+all keyframes uploaded") the budget is instead cumulative: D = f × (bytes of every keyframe
+created so far) − (bytes uploaded so far, first sends only), the link not being the limit.
+Δt is sequence time; with a wall-clock link (netem) and a time-scale s, the window lasts Δt / s
+wall seconds, and D uses that.
   --budget oracle:    capacity = the link's current raw capacity (`Endpoint.capacity_bps()`:
                       the in-process link's trace, or netem's `control/netem/capacity`).
   --budget estimated: D = r̂ × Δt with r̂ the device's own delivery-rate estimate (what it
@@ -147,7 +150,8 @@ class Uploader:
                  policy: Any = None, policy_name: str = "adaptslam", selection_cfg: Any = None,
                  inertial: bool = False, telemetry: TelemetrySink | None = None,
                  clock: Callable[[], float] | None = None, retx_s: float | None = None,
-                 ewma_alpha: float = 0.25, time_scale: float = 1.0):
+                 ewma_alpha: float = 0.25, time_scale: float = 1.0,
+                 kf_fraction: float | None = None):
         from slam.uncertainty import PoseGraph
 
         if budget not in ("oracle", "estimated"):
@@ -156,6 +160,11 @@ class Uploader:
             raise ValueError("window_s must be > 0 and share in (0, 1]")
         if time_scale <= 0:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        if kf_fraction is not None and not 0 < kf_fraction <= 1:
+            raise ValueError(f"kf_fraction must be in (0, 1], got {kf_fraction}")
+        self.kf_fraction = kf_fraction
+        self._created_bytes = 0        # Σ sizes of every keyframe registered (kf_fraction)
+        self._first_sent_bytes = 0     # Σ sizes of keyframes sent at least once
         if policy is None:
             from slam.selection.base import get_policy
             policy = get_policy(policy_name, selection_cfg)
@@ -217,6 +226,7 @@ class Uploader:
             if delta is not None:
                 self._imu[kid] = delta
             self._sizes[kid] = len(encode(keyframe_message(kf, cv, self.cam, self.dev)))
+            self._created_bytes += self._sizes[kid]
 
     def on_keyframe_removed(self, kf_id: int) -> None:
         """The device culled a keyframe: it is no longer a candidate (graph node removed)."""
@@ -244,6 +254,9 @@ class Uploader:
 
     def _budget(self) -> tuple[float, float | None]:
         cap = self.ep.capacity_bps()
+        if self.kf_fraction is not None:
+            return max(0.0, self.kf_fraction * self._created_bytes
+                       - self._first_sent_bytes), cap
         if self.budget == "oracle":
             return (cap or 0.0) * self.wall_window_s * self.share / 8.0, cap
         if self._rate is None:
@@ -259,7 +272,10 @@ class Uploader:
                     self.stats.retx_timeouts += 1
             D, cap = self._budget()
             max_msg = max(self._sizes.values(), default=0)
-            self._tokens = min(self._tokens + D, D + max_msg)
+            if self.kf_fraction is None:
+                self._tokens = min(self._tokens + D, D + max_msg)
+            else:                                  # D is already the cumulative allowance
+                self._tokens = D
             cands = self.candidates()
             cand_bytes = sum(self._sizes[c] for c in cands)
             queued = self.ep.queued_bytes()
@@ -287,6 +303,8 @@ class Uploader:
                     sent_ids.add(c)
                     if c in self._ever_sent:
                         self.stats.resent += 1
+                    else:
+                        self._first_sent_bytes += self._sizes[c]
                     self._ever_sent.add(c)
                     sent += len(data)
                     self.stats.sent_msgs += 1

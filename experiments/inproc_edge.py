@@ -41,7 +41,8 @@ class InProcEdgeLink:
                  selection_cfg: Any = None, inertial: bool = False, device_id: str = "dev0",
                  store_path: str | Path | None = None, edge_params: EdgeParams | None = None,
                  telemetry: TelemetrySink | None = None,
-                 edge_telemetry: TelemetrySink | None = None, t0_s: float = 0.0):
+                 edge_telemetry: TelemetrySink | None = None, t0_s: float = 0.0,
+                 kf_fraction: float | None = None):
         self.link = InProcLink(up, down, share=share, delay_s=delay_s, t0_s=t0_s)
         self.store = EdgeStore(store_path) if store_path else None
         self.edge = EdgeService(self.link.edge, self.store, edge_params,
@@ -50,7 +51,8 @@ class InProcEdgeLink:
         self.uploader = Uploader(
             self.link.device, camera, device_id=device_id, window_s=window_s, share=share,
             budget=budget, policy_name=policy_name, selection_cfg=selection_cfg,
-            inertial=inertial, telemetry=telemetry, clock=lambda: self.link.now)
+            inertial=inertial, telemetry=telemetry, clock=lambda: self.link.now,
+            kf_fraction=kf_fraction)
 
     @classmethod
     def from_config(cls, cfg: Any, camera: CameraInfo, telemetry: TelemetrySink | None = None,
@@ -61,7 +63,8 @@ class InProcEdgeLink:
                    delay_s=cfg.link.delay_ms / 1e3, window_s=cfg.upload.window_s,
                    budget=cfg.upload.budget, policy_name=cfg.upload.policy,
                    selection_cfg=cfg.selection, inertial=cfg.run.mode == "stereo-inertial",
-                   device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry)
+                   device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry,
+                   kf_fraction=cfg.upload.kf_fraction)
 
     def on_keyframe(self, kf: Any, covis: Any = None) -> None:
         """See device.uploader.Uploader.on_keyframe."""

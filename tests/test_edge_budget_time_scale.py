@@ -34,3 +34,34 @@ def test_bad_time_scale_is_rejected() -> None:
     link = InProcLink(trace, None, 1.0, 0.0, 1_000_000)
     with pytest.raises(ValueError, match="time_scale"):
         Uploader(link.device, micro_camera(), time_scale=0.0)
+
+
+@pytest.mark.parametrize("fraction", [0.5, 0.25])
+def test_kf_fraction_uploads_that_share_of_all_keyframe_bytes(fraction: float) -> None:
+    """Fig. 4's constraint: over the run, the keyframes sent (first sends) carry at most
+    `fraction` of all keyframe bytes created, and no more than one keyframe less; candidates
+    passed over stay candidates (the cumulative allowance lets the policy pick later)."""
+    from edge_helpers import micro_keyframes
+
+    kfs = micro_keyframes(step=5)
+    trace = Trace(np.array([1000.0]), np.array([1e9]), loop=True)    # the link is no limit
+    link = InProcLink(trace, None, 1.0, 0.0, 10_000_000)
+    up = Uploader(link.device, micro_camera(), window_s=1.0, budget="oracle",
+                  clock=lambda: link.now, kf_fraction=fraction)
+    for i, kf in enumerate(kfs):
+        up.on_keyframe(kf)
+        link.advance(float(i))
+        up.tick(float(i))
+    sizes = dict(up._sizes)
+    sent = set(up._ever_sent)          # no edge here: unacked ones time out and are resent
+    created, sent_b = sum(sizes.values()), sum(sizes[k] for k in sent)
+    assert sent_b <= fraction * created + 1e-9
+    assert sent_b >= fraction * created - max(sizes.values())
+    assert 0 < len(sent) < len(kfs)
+
+
+def test_kf_fraction_out_of_range_is_rejected() -> None:
+    trace = Trace(np.array([10.0]), np.array([1e6]), loop=True)
+    link = InProcLink(trace, None, 1.0, 0.0, 1_000_000)
+    with pytest.raises(ValueError, match="kf_fraction"):
+        Uploader(link.device, micro_camera(), kf_fraction=1.5)
