@@ -47,13 +47,13 @@ def test_kf_fraction_uploads_that_share_of_all_keyframe_bytes(fraction: float) -
     trace = Trace(np.array([1000.0]), np.array([1e9]), loop=True)    # the link is no limit
     link = InProcLink(trace, None, 1.0, 0.0, 10_000_000)
     up = Uploader(link.device, micro_camera(), window_s=1.0, budget="oracle",
-                  clock=lambda: link.now, kf_fraction=fraction)
+                  clock=lambda: link.now, kf_fraction=fraction, retx_s=1e9)
     for i, kf in enumerate(kfs):
         up.on_keyframe(kf)
         link.advance(float(i))
         up.tick(float(i))
     sizes = dict(up._sizes)
-    sent = set(up._ever_sent)          # no edge here: unacked ones time out and are resent
+    sent = set(up._ever_sent)          # (no edge: nothing is acked; no resend timeouts)
     created, sent_b = sum(sizes.values()), sum(sizes[k] for k in sent)
     assert sent_b <= fraction * created + 1e-9
     assert sent_b >= fraction * created - max(sizes.values())
