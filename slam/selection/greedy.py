@@ -24,6 +24,7 @@ from typing import Literal
 
 import numpy as np
 
+from slam.selection import kernels
 from slam.selection.reuse import (
     approx_gains,
     batched_direct_gains,
@@ -38,6 +39,7 @@ from slam.selection.reuse import (
 )
 
 ReuseMode = Literal["exact", "approx", "off"]
+Engine = Literal["auto", "numba", "numpy"]
 
 
 @dataclass
@@ -98,7 +100,7 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
          costs: np.ndarray | None = None, budget: float | None = None, H: int = 5,
          l_thr: int = 30, mode: ReuseMode = "exact", check: bool = False,
          base_matrix: np.ndarray | None = None, logdet_offset: float = 0.0,
-         beam_base_size: int | None = None) -> GrowResult:
+         beam_base_size: int | None = None, engine: Engine = "auto") -> GrowResult:
     """Top-h greedy growth (Alg. 2) from the base set, adding up to `max_add` candidates
     and/or keeping Σ costs ≤ budget. `costs` is indexed by universe index (only candidate
     entries are used). Returns the best state found. `check` (benchmarks/tests) evaluates every
@@ -109,7 +111,11 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     that touch candidates, with `logdet_offset` the log det of the eliminated block, so the
     reported log det is still that of the full matrix); `beam_base_size` is the base size used
     by the l_thr rule (default n_base). Not combinable with mode "off". Mode "batched-direct"
-    (benchmark reference) builds and factors every Ĩ(Λ ∪ {n}) in one batched call."""
+    (benchmark reference) builds and factors every Ĩ(Λ ∪ {n}) in one batched call.
+
+    `engine`: "numba" runs modes "exact" and "off" in the compiled beam of kernels.py (same
+    beam for both, so their ratio measures Alg. 3); "numpy" this module's vectorised path;
+    "auto" the compiled one when numba is importable and the mode/`check` allow it."""
     U = W.shape[0]
     C = U - n_base
     budgeted = costs is not None
@@ -123,6 +129,24 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     nb_beam = n_base if beam_base_size is None else beam_base_size
     if not np.isfinite(ld0):
         raise ValueError("grow: base set is not connected to the anchors")
+    # compiled beam (kernels.py): modes exact/off; with `check`, engine "numba" runs the
+    # compiled CHECK mode (reuse drives the beam, every pair also factored directly)
+    compiled = mode in ("exact", "off") and (not check or (engine == "numba"
+                                                           and mode == "exact"))
+    if engine == "numba" and not (compiled and kernels.AVAILABLE):
+        raise ValueError(f"grow: engine 'numba' needs numba and mode exact|off "
+                         f"(numba available: {kernels.AVAILABLE}, mode {mode!r})")
+    if compiled and engine != "numpy" and kernels.AVAILABLE:
+        kmode = (kernels.MODE_CHECK if check else kernels.MODE_REUSE if mode == "exact"
+                 else kernels.MODE_DIRECT)
+        B0 = np.linalg.inv(A0) if (n_base and kmode != kernels.MODE_DIRECT) else np.zeros((0, 0))
+        chosen_k, ld_k, ne, err = kernels.run(
+            W, wa, n_base, B0, ld0, max_add=max_add, costs=costs if budgeted else None,
+            budget=budget, H=H, l_thr=l_thr, nb_beam=nb_beam, mode=kmode)
+        kstats: dict = {"n_evals": ne, "reuse": mode, "engine": "numba"}
+        if check:
+            kstats["max_abs_err_exact"] = err
+        return GrowResult(chosen=chosen_k, logdet=ld_k, logdet_base=ld0, stats=kstats)
     Wc = W[:, n_base:] > 0                                   # (U, C) adjacency to candidates
     mask0 = (wa[n_base:] > 0) | Wc[:n_base].any(axis=0)
     beam = _Beam(F=base[None, :], Bs=np.linalg.inv(A0)[None] if n_base else np.zeros((1, 0, 0)),
@@ -206,22 +230,25 @@ def grow(W: np.ndarray, wa: np.ndarray, n_base: int, *, max_add: int | None = No
     chosen = list(ch)
     if best_single is not None and best_single[0] > ld:
         chosen, ld = [best_single[1]], best_single[0]
-    stats: dict = {"n_evals": n_evals, "reuse": mode}
+    stats: dict = {"n_evals": n_evals, "reuse": mode, "engine": "numpy"}
     if check:
         stats.update(max_abs_err_exact=err_exact, max_abs_err_approx=err_approx)
     return GrowResult(chosen=chosen, logdet=ld, logdet_base=ld0, stats=stats)
 
 
-def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 32
-                        ) -> tuple[list[int], float, dict]:
+def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 32,
+                        engine: Engine = "auto") -> tuple[list[int], float, dict]:
     """Problem 4: choose ≤ l_f pool anchors maximising log det(A + Σ_f diag(Wfp[:, f])).
 
     A: (m, m) Ĩ(K_loc ∪ {k}) with k anchored; Wfp: (m, P) weights from the free nodes to each
     pool anchor. The objective is monotone submodular (Lemma 5), so lazy evaluation (stale
     gains are upper bounds; the top is accepted once it is fresh) returns exactly the plain
-    greedy's choice. Stale entries are re-evaluated `batch` at a time in one vectorised call.
-    Anchors with no positive gain are never chosen. Returns (pool indices in the order chosen,
-    total gain, stats)."""
+    greedy's choice. Stale entries are re-evaluated `batch` at a time in one vectorised call
+    (numpy engine) or one at a time (compiled engine, kernels.lazy_anchors). Anchors with no
+    positive gain are never chosen. Returns (pool indices in the order chosen, total gain,
+    stats)."""
+    if engine == "numba" or (engine == "auto" and kernels.AVAILABLE):
+        return kernels.lazy_anchors(A, Wfp, l_f)
     m, P = Wfp.shape
     if l_f <= 0 or P == 0 or m == 0:
         return [], 0.0, {"n_evals": 0}
