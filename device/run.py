@@ -61,6 +61,14 @@ def graph_json(graph: Any, kf_log: list[dict[str, Any]], mode: str, imu_weight: 
             "edges": [[int(a), int(b), float(w)] for a, b, w in graph.edges()]}
 
 
+def _ba_parts(lm_stats: list[LocalMapStats]) -> dict[str, Any]:
+    """Percentiles of the local-BA parts (extract, solve, transfer, apply; ms)."""
+    ok = [s.ba.extra for s in lm_stats if not s.error and s.ba is not None and s.ba.extra]
+    keys = ("extract_ms", "solve_ms", "solve_cpu_ms", "transfer_ms", "apply_ms")
+    return {"ba_process": any("transfer_ms" in e for e in ok),
+            "ba_parts_ms": {k: percentiles(e[k] for e in ok if k in e) for k in keys}}
+
+
 def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                telemetry: Any | None = None, *, sequence: Any | None = None,
                record_graph: Path | None = None) -> dict[str, Any]:
@@ -102,7 +110,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     mapper = LocalMapper(mp, cam, T_B_C, policy, graph, l_loc, l_f, False,
                          orb.scale_factor, run.ba_iterations,
                          anchor_pool=lambda: sorted(anchors), on_done=on_lm,
-                         imu_edges=inertial)
+                         imu_edges=inertial,
+                         ba_process=run.local_mapping_thread and run.local_ba_process)
     if run.local_mapping_thread:
         mapper.start()
     imu: ImuFrontend | None = None
@@ -218,6 +227,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             "processed": len(lm_stats), "errors": mapper.errors,
             "selection_ms": percentiles(s.selection_ms for s in lm_stats if not s.error),
             "ba_ms": percentiles(s.ba_ms for s in lm_stats if not s.error),
+            **_ba_parts(lm_stats),
             "mean_local": float(np.mean([len(s.local) for s in lm_stats])) if lm_stats else 0,
             "mean_fixed": float(np.mean([len(s.fixed) for s in lm_stats])) if lm_stats else 0,
             "fixed_rules": sorted({s.fixed_rule for s in lm_stats if s.fixed_rule}),

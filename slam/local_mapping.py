@@ -1,8 +1,13 @@
 """Local mapping: per new keyframe, covisibility → pose graph, point culling, local-map
-selection by the configured policy (K_loc, K_fixed) and local BA — in its own thread.
+selection by the configured policy (K_loc, K_fixed) and local BA — in its own thread, the
+GTSAM solve optionally in a worker process (`ba_process`: slam.ba_worker; GTSAM holds the GIL
+for a whole call, a thread would stall tracking). Inline (no thread, in-process BA) is the
+deterministic mode for tests.
 
-Latencies are measured separately: `selection_ms` (policy.select_local) and `ba_ms` (GTSAM
-build + LM + write-back). K_g,user (anchor pool) comes from `anchor_pool()` (keyframes whose
+Latencies are measured separately: `selection_ms` (policy.select_local) and `ba_ms` (problem
+extraction + GTSAM graph + LM + write-back, including the transfer to/from the worker, which
+is also reported on its own in `ba.extra`: extract_ms, send_ms, solve_ms, transfer_ms,
+apply_ms). K_g,user (anchor pool) comes from `anchor_pool()` (keyframes whose
 optimised pose came back from the edge); while it is empty the policy applies ORB-SLAM3's
 fixed rule (it reports `fixed_rule`). Errors inside the thread are logged and counted, never
 raised into tracking.
@@ -20,8 +25,15 @@ from typing import Any
 
 import numpy as np
 
+from slam.ba_worker import BAWorker
 from slam.camera import StereoCamera
-from slam.local_ba import BAResult, local_bundle_adjustment
+from slam.local_ba import (
+    BAResult,
+    apply_solution,
+    build_problem,
+    local_bundle_adjustment,
+    result_of,
+)
 from slam.map import Map
 
 log = logging.getLogger(__name__)
@@ -52,7 +64,7 @@ class LocalMapper:
                  scale_factor: float = 1.2, ba_iterations: int = 10,
                  anchor_pool: Callable[[], Sequence[int]] | None = None,
                  on_done: Callable[[LocalMapStats], None] | None = None,
-                 imu_edges: bool | None = None) -> None:
+                 imu_edges: bool | None = None, ba_process: bool = False) -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -68,10 +80,15 @@ class LocalMapper:
         self._thread: threading.Thread | None = None
         self._busy = threading.Event()
         self.graph_lock = threading.RLock()
+        self.ba_process = ba_process      # solve local BA in a worker process
+        self._worker: BAWorker | None = None
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
-        """Start the worker thread (submit() then queues instead of running inline)."""
+        """Start the worker thread (submit() then queues instead of running inline) and, with
+        ba_process, the BA worker process."""
+        if self.ba_process and self._worker is None:
+            self._worker = BAWorker()
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="local-mapping", daemon=True)
             self._thread.start()
@@ -101,11 +118,14 @@ class LocalMapper:
         return True
 
     def stop(self) -> None:
-        """Finish queued work and stop the worker."""
+        """Finish queued work and stop the worker thread and process."""
         if self._thread is not None:
             self._q.put(None)
             self._thread.join()
             self._thread = None
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def _run(self) -> None:
         while True:
@@ -162,10 +182,37 @@ class LocalMapper:
         st.selection_ms = (t2 - t1) * 1e3
         st.local, st.fixed = list(sel.local), list(sel.fixed)
         st.fixed_rule, st.unc = sel.fixed_rule, sel.unc
-        st.ba = local_bundle_adjustment(self.map, st.local, st.fixed, self.cam, self.T_B_C,
-                                        self.scale_factor, self.inertial, self.ba_iterations)
+        if self.ba_process:
+            st.ba = self._ba_in_worker(st.local, st.fixed)
+        else:
+            st.ba = local_bundle_adjustment(self.map, st.local, st.fixed, self.cam, self.T_B_C,
+                                            self.scale_factor, self.inertial, self.ba_iterations)
         st.ba_ms = (time.perf_counter() - t2) * 1e3
         return st
+
+    def _ba_in_worker(self, local: list[int], fixed: list[int]) -> BAResult:
+        """Local BA: extract here, solve in the worker process, apply here."""
+        t0 = time.perf_counter()
+        prob = build_problem(self.map, local, fixed, self.cam, self.T_B_C, self.scale_factor,
+                             self.inertial, self.ba_iterations)
+        if isinstance(prob, str):
+            return BAResult(skipped=prob)
+        if self._worker is None:
+            self._worker = BAWorker()
+        t1 = time.perf_counter()
+        sol, tr = self._worker.solve(prob)
+        t2 = time.perf_counter()
+        n = apply_solution(self.map, prob, sol)
+        t3 = time.perf_counter()
+        res = result_of(prob, sol, n)
+        res.build_ms = (t1 - t0) * 1e3 + sol.graph_ms
+        res.optimise_ms = (t3 - t1) * 1e3 - sol.graph_ms
+        res.extra.update(extract_ms=(t1 - t0) * 1e3, send_ms=tr.send_ms, solve_ms=tr.solve_ms,
+                         solve_cpu_ms=sol.cpu_ms, transfer_ms=tr.overhead_ms,
+                         apply_ms=(t3 - t2) * 1e3, lm_ms=sol.lm_ms, graph_ms=sol.graph_ms,
+                         bytes_out=tr.bytes_out, bytes_in=tr.bytes_in, pims_sent=tr.pims_sent,
+                         restarts=self._worker.restarts)
+        return res
 
     def _cull_points(self, kf_id: int) -> int:
         """ORB-SLAM-style culling of recent points: found/visible < 25 %, or seen by ≤ 2

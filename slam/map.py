@@ -58,6 +58,7 @@ class Map:
         self._found = np.zeros(capacity, np.int32)
         self._obs: list[dict[int, int]] = []
         self.version = 0
+        self.world_version = 0        # bumped when the map is re-expressed in a new world
 
     # ---------------------------------------------------------------- points
     @property
@@ -204,6 +205,7 @@ class Map:
             n = self._n
             self._pos[:n] = self._pos[:n] @ T_new_old[:3, :3].T + T_new_old[:3, 3]
             self.version += 1
+            self.world_version += 1
 
     def covisibility(self, kf_id: int) -> dict[int, int]:
         """Other keyframe id → number of map points shared with kf_id."""
