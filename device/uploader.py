@@ -315,7 +315,8 @@ class Uploader:
             self._tokens = max(0.0, self._tokens - sent)
             self.stats.windows.append((t, D, sent, cand_bytes))
             self.tel.emit("budget", t, {"D_bytes": D, "window_s": self.window_s,
-                                        "source": self.budget})
+                                        "source": self.budget, "candidate_bytes": cand_bytes,
+                                        "tokens_bytes": budget})
             self.tel.emit("bytes", t, {"direction": "up", "bytes": sent,
                                        "window_s": self.window_s})
             if cap is not None:

@@ -232,7 +232,7 @@ def budget_use(records: Sequence[Record]) -> dict[str, float]:
         b = _num(r.payload.get("bytes"))
         if r.payload.get("direction") == "up" and b is not None:
             up[r.device_id].append((float(r.seq_time_s), b))
-    used, budget = [], []
+    used, budget, binding = [], [], []
     for r in of_kind(records, "budget", role="device"):
         d, w = _num(r.payload.get("D_bytes")), _num(r.payload.get("window_s"))
         cands = up.get(r.device_id)
@@ -243,14 +243,20 @@ def budget_use(records: Sequence[Record]) -> dict[str, float]:
         if abs(t[k] - r.seq_time_s) <= 0.5 * w + 1e-9:
             used.append(cands[k][1])
             budget.append(d)
+            cb = _num(r.payload.get("candidate_bytes"))
+            binding.append(cb is not None and cb >= d)   # more waiting than the budget
     if not budget:
         return {"windows": 0}
-    u, b = np.asarray(used), np.asarray(budget)
+    u, b, bind = np.asarray(used), np.asarray(budget), np.asarray(binding, dtype=bool)
     ratio = np.divide(u, b, out=np.zeros_like(u), where=b > 0)
-    return {"windows": int(b.size), "total_use": float(u.sum() / b.sum()) if b.sum() > 0
-            else 0.0, "mean_use": float(ratio.mean()),
-            "over_budget_windows": int(np.sum(u > b + 1e-9)),
-            "budget_bytes_total": float(b.sum()), "used_bytes_total": float(u.sum())}
+    out = {"windows": int(b.size), "total_use": float(u.sum() / b.sum()) if b.sum() > 0
+           else 0.0, "mean_use": float(ratio.mean()),
+           "over_budget_windows": int(np.sum(u > b + 1e-9)),
+           "budget_bytes_total": float(b.sum()), "used_bytes_total": float(u.sum()),
+           "binding_windows": int(bind.sum())}
+    if bind.any() and b[bind].sum() > 0:   # issue 5's target: use of a binding budget
+        out["binding_use"] = float(u[bind].sum() / b[bind].sum())
+    return out
 
 
 def keyframe_roles(records: Iterable[Record]) -> dict[int, set[str]]:
@@ -347,6 +353,9 @@ def run_metrics(records: Sequence[Record], ate: dict[str, Any] | None = None
     if bu.get("windows"):
         m["budget_use_total"] = (bu["total_use"], "")
         m["budget_use_mean"] = (bu["mean_use"], "")
+        if "binding_use" in bu:
+            m["budget_use_binding"] = (bu["binding_use"], "")
+            m["budget_binding_windows"] = (bu["binding_windows"], "")
         m["budget_over_windows"] = (bu["over_budget_windows"], "windows")
     frac, n_up, n_kf = uploaded_fraction(records)
     if n_kf:
