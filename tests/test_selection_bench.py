@@ -37,6 +37,27 @@ def test_recorded_graph_json(tmp_path: Path) -> None:
         graph_from_json_obj({"keyframes": [0, 1], "covisibility": [[0, 7, 3]]}, "rec.json")
 
 
+def test_recorded_graph_from_adaptslam_run(tmp_path: Path) -> None:
+    """The `adaptslam run --record-graph` format (keyframe stream + final nodes/edges)."""
+    from device.run import graph_json
+    from slam.uncertainty import PoseGraph
+
+    src = PoseGraph(imu_weight=500.0, min_covis_weight=15)
+    for i in (0, 1, 2, 4):
+        src.add_keyframe(i, imu_to_previous=i > 0)
+    src.set_covisibility(0, 2, 30)
+    src.set_covisibility(1, 4, 10)          # below min_covis_weight: no edge
+    log = [{"id": i, "t_s": 0.1 * i, "event": "ok", "imu_to_previous": i > 0,
+            "covis": {}} for i in (0, 1, 2, 3, 4)]          # 3 was culled later
+    obj = json.loads(json.dumps(graph_json(src, log, "stereo-inertial", 500.0, 15)))
+    g = graph_from_json_obj(obj, "run.json")
+    assert g.ids() == [0, 1, 2, 4]
+    assert g.weight(0, 1) == 500.0 and g.weight(0, 2) == 30.0 and g.weight(2, 4) == 500.0
+    assert g.weight(1, 4) == 0.0
+    with pytest.raises(ValueError, match="nodes"):
+        graph_from_json_obj({"keyframes": [{"id": 0}]}, "run.json")
+
+
 def test_authors_code_preset_applies_to_the_config() -> None:
     ov = authors_code()
     assert ov["reuse"] == "off" and ov["imu_weight"] == 50.0 and ov["l_f_stereo"] == 9

@@ -9,12 +9,17 @@ every older keyframe (K_g,user). Measured (wall time, best of `repeats`, then th
 the snapshots):
 - ms per select_local of every policy (bruteforce only where under its combination cap);
 - reuse vs direct: the whole Alg. 2 with Alg. 3 (exact) vs with direct Cholesky evaluation
-  of every candidate (same beam, same choices), its speed-up, and the largest difference of
-  any evaluated gain (reuse_max_abs_err) and of the paper's approximate (15)/(16) form; also
-  a "batched direct" reference (every Ĩ(Λ ∪ {n}) built and factored in one numpy call, no
-  reuse) to separate the gain of Alg. 3 from that of vectorisation;
-- uncertainty gaps: on instances small enough for brute force, (Unc_policy − Unc_bf)/|Unc_bf|
-  for Problem 3 (K_loc with k anchored) and Problem 1 (K_loc and K_fixed jointly);
+  of every candidate, both in the SAME compiled beam (kernels.py: same enumeration, ranking
+  and bookkeeping, only the gain evaluation differs), so the ratio measures the algorithm;
+  reuse_max_abs_err = the largest |log det by reuse − log det by direct Cholesky| over every
+  evaluated pair (compiled CHECK mode and the numpy path), and the paper's approximate
+  (15)/(16) form's error. The numpy path (vectorised reuse, per-candidate direct, one batched
+  direct call) is timed too, for reference. The numba kernels are compiled (or loaded from
+  the on-disk cache) before any timing; that cost is reported under "jit";
+- scaling at ρ = 60: compiled reuse vs direct for l_loc ∈ {10, 25, 40, 55}, and the cost of
+  one candidate evaluation alone (Alg. 3's O(s³) vs O(m³)) at the largest free set;
+- uncertainty gaps to brute force (bench_gaps.py): Problem 3 (K_loc with k anchored) and
+  Problem 1 (K_loc and K_fixed jointly) on instances built like the grid's, distributions;
 - upload (Problem 2): ms per select_upload and the global-map uncertainty gap to brute force.
 Numbers depend on the machine's load; the table prints them as measured.
 """
@@ -31,11 +36,14 @@ from typing import Any
 
 import numpy as np
 
+from slam.selection import kernels
 from slam.selection.base import POLICY_MODULES, get_policy, local_component
+from slam.selection.bench_gaps import bruteforce_gaps, prefix_graph, upload_bench
 from slam.selection.bruteforce import TooManyCombinationsError
 from slam.selection.graphgen import RunModel, graph_from_json_obj, grow_graph
 from slam.selection.greedy import grow
-from slam.uncertainty import DisconnectedError, PoseGraph, uncertainty
+from slam.selection.reuse import reduced_from_weights
+from slam.uncertainty import PoseGraph
 
 RHOS = (20, 60, 120)
 L_LOCS = (10, 25)
@@ -96,37 +104,118 @@ def _snapshots(graph_ids: list[int], rho: int, n: int) -> list[int]:
     return sorted({int(x) for x in np.linspace(lo, len(graph_ids) - 1, n)})
 
 
-def _prefix_graph(src: PoseGraph, ids: list[int]) -> PoseGraph:
-    """The graph as it was when ids[-1] was inserted (keyframes ids, all their edges)."""
-    g = PoseGraph(imu_weight=src.imu_weight, min_covis_weight=src.min_covis_weight)
-    keep = set(ids)
-    for kf in ids:
-        g.add_keyframe(kf)
-    for a in ids:
-        for b in src.neighbors(a):
-            if b in keep and src.order(a) < src.order(b):
-                if src.has_imu_edge(a, b):
-                    g.add_imu_edge(a, b)
-                c = src.covisibility(a, b)
-                if c:
-                    g.set_covisibility(a, b, c)
-    return g
+def _med(rows: list[dict[str, float]], key: str) -> float:
+    return round(statistics.median(r[key] for r in rows), 3)
 
 
-def _gap(u: float | None, ref: float) -> float | None:
-    return None if u is None else (u - ref) / abs(ref)
+def _alg2_cell(W: np.ndarray, wa: np.ndarray, l_loc: int, repeats: int, quick: bool
+               ) -> dict[str, float]:
+    """Alg. 2 on one snapshot: wall/cpu ms of compiled reuse and direct (same beam), of the
+    numpy reuse / per-candidate direct / batched direct, and the reuse-vs-direct errors."""
+    out: dict[str, float] = {}
+    runs = {"numpy_reuse": ("exact", "numpy", 2 * repeats),
+            "numpy_direct": ("off", "numpy", 2 if quick else 3),
+            "numpy_batched_direct": ("batched-direct", "numpy", 2 * repeats)}
+    if kernels.AVAILABLE:
+        runs = {"reuse": ("exact", "numba", 4 * repeats), "direct": ("off", "numba", 2 * repeats),
+                **runs}
+    lds = []
+    for name, (mode, eng, reps) in runs.items():
+        t, r = _best_ms(lambda mode=mode, eng=eng: grow(W, wa, 0, max_add=l_loc, mode=mode,
+                                                       engine=eng), reps)
+        out[f"ms_{name}"] = t
+        out[f"cpu_ms_{name}"] = _best_ms.cpu_ms   # type: ignore[attr-defined]
+        lds.append(r.logdet)
+    out["logdet_spread"] = max(lds) - min(lds)
+    chk = grow(W, wa, 0, max_add=l_loc, check=True, engine="numpy").stats
+    out["err_numpy"] = chk["max_abs_err_exact"]
+    out["err_approx"] = chk["max_abs_err_approx"]
+    if kernels.AVAILABLE:
+        out["err_compiled"] = grow(W, wa, 0, max_add=l_loc, check=True,
+                                   engine="numba").stats["max_abs_err_exact"]
+    return out
 
 
-def _unc3(g: PoseGraph, k: int, k_loc: list[int]) -> float | None:
-    try:
-        return uncertainty(g, k_loc, [k])
-    except DisconnectedError:
-        return None
+def _alg2_summary(rows: list[dict[str, float]]) -> dict[str, Any]:
+    """Median over snapshots of _alg2_cell; speed-ups = ratios of the medians."""
+    eng = "" if "ms_reuse" in rows[0] else "numpy_"
+    out: dict[str, Any] = {"alg2_engine": "numba" if not eng else "numpy"}
+    for key in ("reuse", "direct", "numpy_reuse", "numpy_direct", "numpy_batched_direct"):
+        if f"ms_{key}" in rows[0]:
+            out[f"alg2_ms_{key}"] = _med(rows, f"ms_{key}")
+            out[f"alg2_cpu_ms_{key}"] = _med(rows, f"cpu_ms_{key}")
+    if eng:
+        out["alg2_ms_reuse"], out["alg2_cpu_ms_reuse"] = (out["alg2_ms_numpy_reuse"],
+                                                          out["alg2_cpu_ms_numpy_reuse"])
+        out["alg2_ms_direct"], out["alg2_cpu_ms_direct"] = (out["alg2_ms_numpy_direct"],
+                                                            out["alg2_cpu_ms_numpy_direct"])
+    for suf in ("", "cpu_"):
+        out[f"reuse_speedup{'_cpu' if suf else ''}"] = round(
+            out[f"alg2_{suf}ms_direct"] / out[f"alg2_{suf}ms_reuse"], 2)
+        out[f"reuse_speedup_numpy{'_cpu' if suf else ''}"] = round(
+            out[f"alg2_{suf}ms_numpy_direct"] / out[f"alg2_{suf}ms_numpy_reuse"], 2)
+    errs = [r.get("err_compiled", 0.0) for r in rows] + [r["err_numpy"] for r in rows]
+    out["reuse_max_abs_err"] = max(errs)
+    out["reuse_max_abs_err_compiled"] = max(r.get("err_compiled", 0.0) for r in rows)
+    out["reuse_max_abs_err_numpy"] = max(r["err_numpy"] for r in rows)
+    out["approx_max_abs_err"] = max(r["err_approx"] for r in rows)
+    out["reuse_equals_direct"] = max(r["logdet_spread"] for r in rows) <= 1e-9
+    return out
+
+
+def _scaling(full: PoseGraph, ids: list[int], repeats: int, quick: bool) -> dict[str, Any]:
+    """Compiled reuse vs direct at ρ = 60 for growing l_loc, and the cost of one candidate
+    evaluation alone at the largest free set (same candidates, both forms)."""
+    rho = min(60, len(ids) - 12)
+    pos = len(ids) - 1
+    g = prefix_graph(full, ids[: pos + 1])
+    comp = local_component(g, ids[pos], ids[pos - rho: pos])
+    W, wa = g.weight_matrix(comp), g.weight_to_set(comp, [ids[pos]])
+    out: dict[str, Any] = {"rho": rho, "n_candidates": len(comp), "alg2": []}
+    if not kernels.AVAILABLE:
+        return out
+    for l_loc in (10, 25) if quick else (10, 25, 40, 55):
+        if l_loc >= len(comp):
+            continue
+        te, _ = _best_ms(lambda n=l_loc: grow(W, wa, 0, max_add=n, engine="numba"),
+                         4 * repeats)
+        ce = _best_ms.cpu_ms   # type: ignore[attr-defined]
+        td, _ = _best_ms(lambda n=l_loc: grow(W, wa, 0, max_add=n, mode="off",
+                                              engine="numba"), 2 * repeats)
+        cd = _best_ms.cpu_ms   # type: ignore[attr-defined]
+        out["alg2"].append({"l_loc": l_loc, "ms_reuse": round(te, 3), "ms_direct": round(td, 3),
+                            "speedup": round(td / te, 2), "speedup_cpu": round(cd / ce, 2)})
+    m_free = min(55, len(comp) - 5) if not quick else min(25, len(comp) - 5)
+    r = grow(W, wa, 0, max_add=m_free, H=1, engine="numba")
+    F = np.asarray(r.chosen, dtype=np.int64)
+    A = reduced_from_weights(W, wa, F)
+    B, ld = np.linalg.inv(A), float(np.linalg.slogdet(A)[1])
+    fs = set(F.tolist())
+    cands = np.array([i for i in range(len(comp)) if i not in fs
+                      and ((W[i, F] > 0).any() or wa[i] > 0)], dtype=np.int64)
+    if cands.size:
+        reps = 200 if quick else 1000
+        per = {}
+        for name, mode in (("reuse", kernels.MODE_REUSE), ("direct", kernels.MODE_DIRECT)):
+            t, _ = _best_ms(lambda mode=mode: kernels.eval_pairs(W, wa, B, F, ld, cands, mode,
+                                                                 reps), 3)
+            per[name] = t * 1e3 / (reps * cands.size)          # µs per evaluation
+        s_mean = float(np.mean([(W[c, F] > 0).sum() for c in cands]))
+        out["per_evaluation"] = {"m_free": int(F.size), "n_candidates": int(cands.size),
+                                 "mean_support_s": round(s_mean, 2),
+                                 "us_reuse": round(per["reuse"], 4),
+                                 "us_direct": round(per["direct"], 4),
+                                 "speedup": round(per["direct"] / per["reuse"], 1)}
+    return out
 
 
 def run(args: Any) -> dict[str, Any]:
     """Run the benchmark; returns the result dict (prints a table unless args.json)."""
     blas_1 = single_thread_blas()
+    t_jit = time.perf_counter()
+    jit_s = kernels.warm_up()       # compile / load the kernels before anything is timed
+    jit = {"numba_available": kernels.AVAILABLE, "warm_up_s": round(jit_s, 3),
+           "wall_s_incl_import": round(time.perf_counter() - t_jit, 3), **kernels.cache_stats()}
     load_before = _load()
     quick = bool(getattr(args, "quick", False))
     tiny = bool(getattr(args, "tiny", False))      # tests only: one small case
@@ -161,19 +250,15 @@ def run(args: Any) -> dict[str, Any]:
         if len(ids) < rho + 12:        # a recorded graph shorter than this case
             continue
         snaps = _snapshots(ids, rho, n_snap)
-        graphs = {pos: _prefix_graph(full, ids[: pos + 1]) for pos in snaps}
+        graphs = {pos: prefix_graph(full, ids[: pos + 1]) for pos in snaps}
         for l_loc in (10,) if tiny else L_LOCS:
             l_f = 9 if l_loc == 10 else 10
             row: dict[str, Any] = {"rho": rho, "l_loc": l_loc, "l_f": l_f}
             ms: dict[str, list[float]] = {p: [] for p in policies}
             cpu: dict[str, list[float]] = {p: [] for p in policies}
             unc: dict[str, list[float | None]] = {p: [] for p in policies}
-            t_ex, t_di, err_ex, err_ap, same = [], [], 0.0, 0.0, True
+            alg2: list[dict[str, float]] = []
             refused = False
-            c_ex: list[float] = []
-            c_di: list[float] = []
-            t_bd: list[float] = []
-            c_bd: list[float] = []
             for pos in snaps:
                 g, k = graphs[pos], ids[pos]
                 cands, pool = ids[pos - rho: pos], ids[: pos - rho]
@@ -193,42 +278,13 @@ def run(args: Any) -> dict[str, Any]:
                     unc[name].append(sel.unc)
                 comp = local_component(g, k, cands)
                 W, wa = g.weight_matrix(comp), g.weight_to_set(comp, [k])
-                te, r_ex = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n),
-                                    2 * repeats)
-                c_ex.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
-                td, r_di = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n,
-                                                                     mode="off"),
-                                    2 if quick else 3)
-                c_di.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
-                tb, r_bd = _best_ms(lambda W=W, wa=wa, n=l_loc: grow(W, wa, 0, max_add=n,
-                                                                     mode="batched-direct"),
-                                    2 * repeats)
-                t_bd.append(tb)
-                c_bd.append(_best_ms.cpu_ms)  # type: ignore[attr-defined]
-                same &= abs(r_ex.logdet - r_bd.logdet) <= 1e-9
-                t_ex.append(te)
-                t_di.append(td)
-                same &= abs(r_ex.logdet - r_di.logdet) <= 1e-9
-                chk = grow(W, wa, 0, max_add=l_loc, check=True).stats
-                err_ex = max(err_ex, chk["max_abs_err_exact"])
-                err_ap = max(err_ap, chk["max_abs_err_approx"])
+                alg2.append(_alg2_cell(W, wa, l_loc, repeats, quick))
             row["ms_per_selection"] = {p: round(statistics.median(v), 3) for p, v in ms.items()
                                        if v}
             row["cpu_ms_per_selection"] = {p: round(statistics.median(v), 3)
                                            for p, v in cpu.items() if v}
-            row["alg2_cpu_ms_reuse"] = round(statistics.median(c_ex), 3)
-            row["alg2_cpu_ms_direct"] = round(statistics.median(c_di), 3)
-            row["alg2_ms_batched_direct"] = round(statistics.median(t_bd), 3)
-            row["alg2_cpu_ms_batched_direct"] = round(statistics.median(c_bd), 3)
-            row["reuse_speedup_cpu"] = round(statistics.median(c_di)
-                                             / statistics.median(c_ex), 2)
             row["bruteforce"] = "ran" if ms["bruteforce"] else "refused (over 50000 combinations)"
-            row["alg2_ms_reuse"] = round(statistics.median(t_ex), 3)
-            row["alg2_ms_direct"] = round(statistics.median(t_di), 3)
-            row["reuse_speedup"] = round(statistics.median(t_di) / statistics.median(t_ex), 2)
-            row["reuse_max_abs_err"] = err_ex
-            row["approx_max_abs_err"] = err_ap
-            row["reuse_equals_direct"] = bool(same)
+            row.update(_alg2_summary(alg2))
             row["mean_unc"] = {p: round(statistics.mean(u for u in v if u is not None), 4)
                                for p, v in unc.items() if any(u is not None for u in v)}
             row["disconnected"] = {p: sum(u is None for u in v) for p, v in unc.items()
@@ -238,7 +294,7 @@ def run(args: Any) -> dict[str, Any]:
                 headline = row
     if headline:   # the same selection with a plain greedy (H = 1): cost of the beam
         pos = _snapshots(ids, headline["rho"], 1)[-1]
-        g1 = _prefix_graph(full, ids[: pos + 1])
+        g1 = prefix_graph(full, ids[: pos + 1])
         c1, p1 = ids[pos - headline["rho"]: pos], ids[: pos - headline["rho"]]
         for hh in (1, 5):
             pol = get_policy("adaptslam", _Cfg(H=hh))
@@ -247,8 +303,9 @@ def run(args: Any) -> dict[str, Any]:
                                                              headline["l_f"]), 2 * repeats)
             headline[f"adaptslam_H{hh}_ms"] = round(t, 3)
             headline[f"adaptslam_H{hh}_cpu_ms"] = round(_best_ms.cpu_ms, 3)  # type: ignore
-    gaps = _bruteforce_gaps(full, ids, quick, tiny)
-    upload = _upload_bench(full, ids, repeats, tiny)
+    scaling = _scaling(full, ids, 1 if tiny else repeats, quick or tiny)
+    gaps = bruteforce_gaps(full if graph_file else None, quick, tiny)
+    upload = upload_bench(full, ids, repeats, _best_ms, tiny)
     gap1 = gaps["problem1"]["adaptslam"]["max"]
     gap3 = gaps["problem3"]["adaptslam"]["max"]
     if not grid:
@@ -260,7 +317,12 @@ def run(args: Any) -> dict[str, Any]:
                     "openblas_single_thread": blas_1,
                     "timing": "wall ms = best of repeats (median over snapshots); cpu ms = "
                               "process CPU time, same protocol"},
+        "jit": jit,
         "reuse_speedup_cpu": headline.get("reuse_speedup_cpu"),
+        "reuse_speedup_engine": headline.get("alg2_engine"),
+        "reuse_speedup_numpy": headline.get("reuse_speedup_numpy"),
+        "reuse_speedup_numpy_cpu": headline.get("reuse_speedup_numpy_cpu"),
+        "reuse_scaling": scaling,
         "grid_headline_h": {k: v for k, v in headline.items() if k.startswith("adaptslam_H")},
         "cpu_ms_per_selection": headline.get("cpu_ms_per_selection", {}),
         "reuse_speedup": headline.get("reuse_speedup"),
@@ -268,6 +330,8 @@ def run(args: Any) -> dict[str, Any]:
         "approx_max_abs_err": max(r["approx_max_abs_err"] for r in grid),
         "adaptslam_over_bruteforce_unc_gap": gap1,
         "adaptslam_over_bruteforce_unc_gap_problem3": gap3,
+        "adaptslam_over_bruteforce_unc_gap_mean": gaps["problem1"]["adaptslam"]["mean"],
+        "adaptslam_over_bruteforce_unc_gap_problem3_mean": gaps["problem3"]["adaptslam"]["mean"],
         "adaptslam_over_bruteforce_unc_gap_note": "max over brute-force instances of "
         "(Unc_adaptslam − Unc_bf)/|Unc_bf|; headline = Problem 1 (K_loc and K_fixed jointly), "
         "_problem3 = K_loc only with k anchored",
@@ -293,93 +357,6 @@ def run(args: Any) -> dict[str, Any]:
     return res
 
 
-def _bruteforce_gaps(full: PoseGraph, ids: list[int], quick: bool, tiny: bool = False
-                     ) -> dict[str, Any]:
-    """Relative Unc gaps to brute force on small instances (Problem 3 and Problem 1)."""
-    cases3 = [(12, 4), (16, 6), (20, 10)] if not quick else [(12, 4), (16, 6)]
-    cases1 = [(10, 4, 3), (12, 5, 3)] if not quick else [(10, 4, 3)]
-    if tiny:
-        cases3, cases1 = [(8, 3)], [(8, 3, 2)]
-    n_snap = 1 if tiny else 2 if quick else 3
-    out: dict[str, Any] = {}
-    names = [p for p in POLICY_MODULES if p not in ("bruteforce", "orbslam3")]
-    for label, cases in (("problem3", cases3), ("problem1", cases1)):
-        per: dict[str, list[float]] = {p: [] for p in names}
-        discon: dict[str, int] = {p: 0 for p in names}
-        for case in cases:
-            rho, l_loc = case[0], case[1]
-            l_f = case[2] if len(case) > 2 else 0
-            if len(ids) < rho + 20:
-                continue
-            for pos in _snapshots(ids, rho + 8, n_snap):
-                g = _prefix_graph(full, ids[: pos + 1])
-                k, cands = ids[pos], ids[pos - rho: pos]
-                pool = ids[max(0, pos - rho - 8): pos - rho] if label == "problem1" else []
-                bf = get_policy("bruteforce", _Cfg()).select_local(g, k, cands, pool, l_loc,
-                                                                   l_f)
-                ref = bf.unc if label == "problem1" else _unc3(g, k, bf.local[1:])
-                for p in names:
-                    sel = get_policy(p, _Cfg()).select_local(g, k, cands, pool, l_loc, l_f)
-                    u = sel.unc if label == "problem1" else _unc3(g, k, sel.local[1:])
-                    gap = _gap(u, ref)
-                    if gap is None:
-                        discon[p] += 1
-                    else:
-                        per[p].append(gap)
-        out[label] = {p: {"max": round(max(v), 6) if v else None,
-                          "mean": round(statistics.mean(v), 6) if v else None,
-                          "n": len(v), "disconnected": discon[p]} for p, v in per.items()}
-        out[label]["cases"] = [list(c) for c in cases]
-    return out
-
-
-def _upload_bench(full: PoseGraph, ids: list[int], repeats: int, tiny: bool = False
-                  ) -> dict[str, Any]:
-    """Problem 2: ms per select_upload (ρ = 60) and global-Unc gap to brute force (ρ = 14)."""
-    rng = np.random.default_rng(0)
-    sizes = {kf: int(rng.lognormal(math.log(40_000), 0.3)) for kf in ids}
-    out: dict[str, Any] = {"sizes": "lognormal, median 40 kB", "budget": "half the bytes"}
-    pos = len(ids) - 1
-    cases = (("timing", 20, 30), ("gap", 8, 10)) if tiny else (("timing", 60, 120),
-                                                               ("gap", 14, 30))
-    for label, rho, n_edge in cases:
-        if len(ids) < rho + 4:
-            continue
-        g = _prefix_graph(full, ids[: pos + 1])
-        cands, edge = ids[pos - rho + 1: pos + 1], ids[max(0, pos - rho - n_edge + 1):
-                                                       pos - rho + 1]
-        budget = 0.5 * sum(sizes[c] for c in cands)
-        glob: dict[str, float | None] = {}
-        ms: dict[str, float] = {}
-        cpu_up: dict[str, float] = {}
-        for name in POLICY_MODULES:
-            if name == "bruteforce" and label == "timing":
-                continue
-            pol = get_policy(name, _Cfg())
-            t, up = _best_ms(lambda pol=pol, g=g, c=cands, e=edge, b=budget:
-                             pol.select_upload(g, c, e, sizes, b),
-                             1 if name == "bruteforce" else repeats)
-            ms[name] = round(t, 3)
-            cpu_up[name] = round(_best_ms.cpu_ms, 3)  # type: ignore[attr-defined]
-            try:
-                glob[name] = uncertainty(g, [x for x in [*edge, *up] if x != edge[0]],
-                                         [edge[0]])
-            except DisconnectedError:
-                glob[name] = None
-        if label == "timing":
-            out["rho"] = rho
-            out["ms_per_selection"] = ms
-            out["cpu_ms_per_selection"] = cpu_up
-        else:
-            ref = glob["bruteforce"]
-            if ref is None:
-                continue
-            out["gap_rho"] = rho
-            out["gap_vs_bruteforce"] = {p: (None if u is None else round(_gap(u, ref), 6))
-                                        for p, u in glob.items() if p != "bruteforce"}
-    return out
-
-
 def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.4%}"
 
@@ -392,33 +369,65 @@ def format_table(res: dict[str, Any]) -> str:
                                                                  else "") + ")", ""]
     head = f"{'rho':>4} {'l_loc':>5} " + " ".join(f"{p[:10]:>10}" for p in pols)
     head += f" {'alg2 reuse':>10} {'direct':>8} {'speedup':>7} {'reuse err':>9} {'approx err':>10}"
-    lines += ["ms per select_local (median over snapshots, best of repeats)", head]
+    eng = res["grid"][0].get("alg2_engine", "numpy")
+    lines += ["ms per select_local (median over snapshots, best of repeats); Alg. 2 reuse vs "
+              f"direct in the {eng} engine", head]
     for r in res["grid"]:
         cells = " ".join(f"{r['ms_per_selection'].get(p, float('nan')):>10.2f}"
                          if p in r["ms_per_selection"] else f"{'refused':>10}" for p in pols)
-        lines.append(f"{r['rho']:>4} {r['l_loc']:>5} {cells} {r['alg2_ms_reuse']:>10.2f} "
-                     f"{r['alg2_ms_direct']:>8.2f} {r['reuse_speedup']:>7.1f} "
+        lines.append(f"{r['rho']:>4} {r['l_loc']:>5} {cells} {r['alg2_ms_reuse']:>10.3f} "
+                     f"{r['alg2_ms_direct']:>8.3f} {r['reuse_speedup']:>7.2f} "
                      f"{r['reuse_max_abs_err']:>9.1e} {r['approx_max_abs_err']:>10.2e}")
-    lines += ["", "CPU ms (process time, same protocol): adaptslam select_local | Alg. 2 reuse"
-              " | Alg. 2 direct | speed-up | Alg. 2 batched direct (wall ms)"]
+    lines += ["", "CPU ms (process time): adaptslam select_local | Alg. 2 reuse | direct | "
+              "speed-up || numpy path wall ms: reuse | per-candidate direct | batched direct "
+              "(speed-up)"]
     for r in res["grid"]:
         lines.append(f"  rho={r['rho']:>3} l_loc={r['l_loc']:>2}: "
-                     f"{r['cpu_ms_per_selection'].get('adaptslam', float('nan')):8.2f} | "
-                     f"{r['alg2_cpu_ms_reuse']:8.2f} | {r['alg2_cpu_ms_direct']:8.2f} | "
-                     f"{r['reuse_speedup_cpu']:5.1f}x | {r['alg2_cpu_ms_batched_direct']:8.2f} "
-                     f"({r['alg2_ms_batched_direct']:.2f})")
+                     f"{r['cpu_ms_per_selection'].get('adaptslam', float('nan')):7.2f} | "
+                     f"{r['alg2_cpu_ms_reuse']:7.3f} | {r['alg2_cpu_ms_direct']:7.3f} | "
+                     f"{r['reuse_speedup_cpu']:5.2f}x || {r['alg2_ms_numpy_reuse']:7.2f} | "
+                     f"{r['alg2_ms_numpy_direct']:7.2f} | {r['alg2_ms_numpy_batched_direct']:6.2f}"
+                     f" ({r['reuse_speedup_numpy']:.1f}x)")
+    sc = res["reuse_scaling"]
+    if sc.get("alg2"):
+        lines += ["", f"compiled Alg. 2 reuse vs direct, rho={sc['rho']} (one snapshot): "
+                  + "; ".join(f"l_loc={a['l_loc']}: {a['ms_reuse']} vs {a['ms_direct']} ms = "
+                              f"{a['speedup']}x (cpu {a['speedup_cpu']}x)" for a in sc["alg2"])]
+    if sc.get("per_evaluation"):
+        pe = sc["per_evaluation"]
+        lines.append(f"one candidate evaluation at m={pe['m_free']} (mean support s="
+                     f"{pe['mean_support_s']}): reuse {pe['us_reuse']} µs, direct "
+                     f"{pe['us_direct']} µs = {pe['speedup']}x")
+    j = res["jit"]
+    lines.append(f"numba warm-up before timing: {j['warm_up_s']} s (cache hits "
+                 f"{j['cache_hits']}, misses {j['cache_misses']}; available "
+                 f"{j['numba_available']})")
     lines += ["", "mean Unc (scalar −log det L̃, lower is better) per case:"]
     for r in res["grid"]:
         u = ", ".join(f"{p}={v:.2f}" for p, v in r["mean_unc"].items())
         d = f"  disconnected: {r['disconnected']}" if r["disconnected"] else ""
         lines.append(f"  rho={r['rho']:>3} l_loc={r['l_loc']:>2}: {u}{d}")
-    lines += ["", "Unc gap to brute force, (Unc − Unc_bf)/|Unc_bf| (max / mean over instances):"]
+    gp_all = res["bruteforce_gaps"]
+    lines += ["", "Unc gap to brute force, (Unc − Unc_bf)/|Unc_bf|: mean / p90 / max, exact = "
+              f"instances solved exactly ({gp_all['instances']}; {gp_all['seconds']} s)"]
     for label in ("problem3", "problem1"):
-        gp = res["bruteforce_gaps"][label]
-        cells = ", ".join(f"{p}={v['max']}/{v['mean']}" + (f" ({v['disconnected']} disc.)"
-                                                            if v["disconnected"] else "")
-                          for p, v in gp.items() if p != "cases")
-        lines.append(f"  {label} cases {gp['cases']}: {cells}")
+        gp = gp_all[label]
+        lines.append(f"  {label} cases {gp['cases']} (refused over cap: "
+                     f"{gp['refused_over_cap']}):")
+        for p in ("adaptslam", "drop_oldest", "orbbuf", "random"):
+            v = gp[p]
+            lines.append(f"    {p:12s} n={v['n']:>3} mean={v['mean']} p90={v['p90']} "
+                         f"max={v['max']} exact={v['exact']}/{v['n']} "
+                         f"≤2%={v['within_2pct']}/{v['n']}"
+                         + (f" disconnected={v['disconnected']}" if v["disconnected"] else ""))
+        h = gp["adaptslam_hard_instances"]
+        lines.append(f"    adaptslam on instances DropOldest does not solve: n={h['n']} "
+                     f"mean={h['mean']} max={h['max']}")
+        if label == "problem1":
+            for key in ("adaptslam_problem4_greedy_loss", "adaptslam_decomposition_loss"):
+                v = gp[key]
+                lines.append(f"    {key}: mean={v['mean']} max={v['max']} "
+                             f"exact={v['exact']}/{v['n']}")
     up = res["upload"]
     lines += ["", f"upload (Problem 2), rho={up.get('rho')}: wall ms "
               + ", ".join(f"{p}={v}" for p, v in up.get("ms_per_selection", {}).items()),

@@ -106,14 +106,28 @@ class Policy:
         sizes = range(n, -1, -1) if joint else [n]
         n_loc = sum(math.comb(len(comp), r) for r in sizes)
         n_fix = math.comb(len(rel), nf) if joint else 1
-        self._check(n_loc * n_fix, f"Problem 1 (Σ_r≤{n} C({len(comp)},r) local × "
-                                   f"C({len(rel)},{nf}) fixed)")
         W = graph.weight_matrix(comp)
         wa = graph.weight_to_set(comp, [new_kf])
-        best_ld, best_loc, best_fix = -np.inf, (), ()
-        count = 0
         if joint:
             Wfr = graph.weight_block(comp, rel)
+        if n_loc * n_fix > self.max_combinations and joint and n_loc <= self.max_combinations:
+            # the bound assumes every K_loc touches all of `rel`; count exactly instead
+            # (each K_loc only enumerates the anchors adjacent to it)
+            adj_mask = Wfr > 0
+            exact = 0
+            for r in sizes:
+                for block in _chunks(itertools.combinations(range(len(comp)), r), r):
+                    na = adj_mask[block].any(axis=1).sum(axis=1) if r else np.zeros(1, int)
+                    exact += sum(math.comb(int(a), min(l_f, int(a))) for a in na.tolist())
+                    if exact > self.max_combinations:
+                        break
+            self._check(exact, f"Problem 1 (Σ over K_loc ⊆ C({len(comp)}, ≤{n}) of "
+                               f"C(adjacent anchors, ≤{nf}))")
+        else:
+            self._check(n_loc * n_fix, f"Problem 1 (Σ_r≤{n} C({len(comp)},r) local × "
+                                       f"C({len(rel)},{nf}) fixed)")
+        best_ld, best_loc, best_fix = -np.inf, (), ()
+        count = 0
         blocks = (b for r in sizes
                   for b in _chunks(itertools.combinations(range(len(comp)), r), r))
         for block in blocks:

@@ -18,7 +18,11 @@ a running system grows its graph.
 
 `graph_from_json_obj` loads a recorded graph: {"keyframes": [ids in temporal order],
 "covisibility": [[a, b, shared_points], ...], "imu": [[a, b], ...], optional "imu_weight",
-"min_covis_weight"}; or the plain edge list [[a, b, weight], ...] (weights as covisibility).
+"min_covis_weight"}; or the plain edge list [[a, b, weight], ...] (weights as covisibility);
+or the file written by `adaptslam run --record-graph` (version 1: "keyframes" is the
+insertion stream [{"id", "t_s", "event", "imu_to_previous", "covis"}, ...], "nodes" the ids
+of the final graph, "edges" [[a, b, total weight], ...] of the final graph): the final graph
+is loaded, keyframes in stream order, each total weight (IMU + covisibility) as one edge.
 """
 
 from __future__ import annotations
@@ -88,6 +92,9 @@ def graph_from_json_obj(obj: Any, source: str = "graph") -> PoseGraph:
         obj = {"covisibility": obj}
     if not isinstance(obj, dict):
         raise ValueError(f"{source}: expected an object or an edge list")
+    kfs = obj.get("keyframes")
+    if isinstance(kfs, list) and kfs and isinstance(kfs[0], dict):
+        obj = _recorded_v1(obj, source)
     covis = obj.get("covisibility", obj.get("edges", []))
     imu = obj.get("imu", [])
     try:
@@ -115,3 +122,16 @@ def graph_from_json_obj(obj: Any, source: str = "graph") -> PoseGraph:
             except ValueError as err:
                 raise ValueError(f"{source}: {name}[{i}]: {err}") from None
     return g
+
+
+def _recorded_v1(obj: dict[str, Any], source: str) -> dict[str, Any]:
+    """`adaptslam run --record-graph` (version 1) → the plain form above (final graph)."""
+    nodes = obj.get("nodes")
+    if not isinstance(nodes, list):
+        raise ValueError(f"{source}: recorded graph without a 'nodes' list")
+    keep = set(nodes)
+    order = [int(k["id"]) for k in obj["keyframes"] if isinstance(k, dict) and "id" in k]
+    ids = [i for i in dict.fromkeys(order) if i in keep]
+    ids += sorted(keep - set(ids))
+    return {"keyframes": ids, "covisibility": obj.get("edges", []), "imu": [],
+            "imu_weight": obj.get("imu_weight", 500.0), "min_covis_weight": 1}

@@ -521,6 +521,30 @@ def lazy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int) -> tuple[list[int], f
     return [int(x) for x in ch], float(total), {"n_evals": int(ne), "engine": "numba"}
 
 
+@njit
+def eval_pairs(W: np.ndarray, wa: np.ndarray, B: np.ndarray, F: np.ndarray, ld: float,
+               cands: np.ndarray, mode: int, reps: int) -> float:
+    """Benchmark helper: evaluate the gain of every candidate in `cands` for the free set F
+    (inverse B, log det ld) `reps` times by REUSE or DIRECT; returns the sum of the gains of
+    one pass (timing is done by the caller; isolates Alg. 3's per-candidate cost)."""
+    m = F.shape[0]
+    L = m + 2
+    S = np.empty(L, dtype=np.int64)
+    r = np.empty(L)
+    P = np.empty((L, L))
+    y = np.empty(L)
+    idx = np.empty(L, dtype=np.int64)
+    total = 0.0
+    for _ in range(reps):
+        total = 0.0
+        for c in cands:
+            if mode == MODE_DIRECT:
+                total += _gain_direct(W, wa, F, m, c, ld, P, idx)
+            else:
+                total += _gain_reuse(W, wa, B, F, m, c, S, r, P, y)
+    return total
+
+
 def run(W: np.ndarray, wa: np.ndarray, n_base: int, B0: np.ndarray, ld0: float, *,
         max_add: int | None, costs: np.ndarray | None, budget: float | None, H: int,
         l_thr: int, nb_beam: int, mode: int) -> tuple[list[int], float, int, float]:
@@ -541,6 +565,16 @@ def run(W: np.ndarray, wa: np.ndarray, n_base: int, B0: np.ndarray, ld0: float, 
 _WARM: dict[str, float] = {}
 
 
+def cache_stats() -> dict[str, int]:
+    """Numba on-disk cache hits/misses of this process, summed over the kernels."""
+    hits = misses = 0
+    if AVAILABLE:
+        for f in (grow_kernel, lazy_anchors_kernel, eval_pairs):
+            hits += sum(f.stats.cache_hits.values())
+            misses += sum(f.stats.cache_misses.values())
+    return {"cache_hits": hits, "cache_misses": misses}
+
+
 def warm_up() -> float:
     """Compile (or load from numba's cache) every grow_kernel specialisation once, on a tiny
     graph. Returns the seconds this call took (0 after the first call, or without numba)."""
@@ -556,5 +590,8 @@ def warm_up() -> float:
         run(W, wa, 1, B0, math.log(8.0), max_add=None, costs=np.ones(3), budget=2.0, H=2,
             l_thr=30, nb_beam=1, mode=mode)
     lazy_anchors(np.array([[4.0, -1.0], [-1.0, 3.0]]), np.array([[1.0, 0.0], [2.0, 1.0]]), 1)
+    for mode in (MODE_REUSE, MODE_DIRECT):
+        eval_pairs(W, wa, np.array([[0.2]]), np.array([1]), math.log(5.0), np.array([0, 2]),
+                   mode, 1)
     _WARM["s"] = time.perf_counter() - t
     return _WARM["s"]
