@@ -138,11 +138,12 @@ def radius_pairs(points_xy: np.ndarray, query_xy: np.ndarray, radius: np.ndarray
 
 def best_unique_matches(qi: np.ndarray, pj: np.ndarray, dist: np.ndarray, max_dist: int,
                         ratio: float | None, n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """From candidate pairs keep each query's best (ratio test vs its 2nd best), then make
-    each point j used once (lowest distance wins). Returns (query idx, point idx)."""
+    """From candidate pairs keep each query's best (lowest distance, ties: lowest j; ratio
+    test vs its 2nd best), then make each point j used once (lowest distance wins, ties:
+    lowest query). Returns (query idx, point idx) ordered by point idx."""
     if len(qi) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    o = np.lexsort((dist, qi))
+    o = np.lexsort((pj, dist, qi))          # ties: lowest point index first
     qi, pj, dist = qi[o], pj[o], dist[o]
     first = np.ones(len(qi), bool)
     first[1:] = qi[1:] != qi[:-1]

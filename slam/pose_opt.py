@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam import track_kernels
 from slam.camera import StereoCamera, se3_exp, se3_normalize
 
 CHI2_STEREO = 7.815
@@ -48,8 +49,9 @@ def residuals(T_c_w: np.ndarray, P_w: np.ndarray, meas: np.ndarray, stereo: np.n
 
 def optimize_pose(T_c_w: np.ndarray, P_w: np.ndarray, uv: np.ndarray, u_r: np.ndarray,
                   inv_sigma2: np.ndarray, cam: StereoCamera, rounds: int = 4,
-                  iterations: int = 10) -> PoseResult:
-    """GN on the left perturbation T ← exp(δ)·T, δ = (ρ, φ). See module doc."""
+                  iterations: int = 10, compiled: bool = True) -> PoseResult:
+    """GN on the left perturbation T ← exp(δ)·T, δ = (ρ, φ). See module doc.
+    `compiled`: the numba loop (slam.track_kernels) when available, else numpy."""
     m = len(P_w)
     T = se3_normalize(np.asarray(T_c_w, dtype=np.float64))
     stereo = np.isfinite(u_r)
@@ -61,6 +63,12 @@ def optimize_pose(T_c_w: np.ndarray, P_w: np.ndarray, uv: np.ndarray, u_r: np.nd
     chi2 = np.zeros(m)
     if m < 3:
         return PoseResult(T, np.zeros(m, bool), np.full(m, np.inf))
+    if compiled and track_kernels.AVAILABLE:
+        info = np.asarray(inv_sigma2, np.float64)
+        T, inl, chi2 = track_kernels.pose_gn(T, P_w, meas, stereo, info, th,
+                                             (cam.fx, cam.fy, cam.cx, cam.cy, cam.bf),
+                                             rounds, iterations)
+        return PoseResult(se3_normalize(T), inl, chi2)
     for rnd in range(rounds):
         robust = rnd < rounds - 1
         for _ in range(iterations):

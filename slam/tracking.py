@@ -17,6 +17,7 @@ from enum import StrEnum
 import cv2
 import numpy as np
 
+from slam import track_kernels
 from slam.camera import StereoCamera, pose_delta, se3_inv, se3_normalize, transform
 from slam.features import (
     TH_HIGH,
@@ -60,6 +61,7 @@ class TrackerConfig:
     fine_radius_px: float = 4.0
     reloc_keyframes: int = 30
     subpixel_stereo: bool = True
+    compiled_search: bool = True          # numba projection search (same rule as numpy path)
 
 
 @dataclass
@@ -112,6 +114,8 @@ class Tracker:
         self.counters = {"relocalised": 0, "rejected_jump": 0, "reinit": 0, "pnp_fallback": 0}
         self.th_depth = self.cfg.th_depth_baselines * cam.baseline
         self.max_frames = max(1, round(self.cfg.camera_rate_hz))
+        if self.cfg.compiled_search and track_kernels.AVAILABLE:
+            track_kernels.warm_up()            # compile / load the cache before frame 1
 
     # ----------------------------------------------------------------- public
     def track(self, frame_id: int, t_ns: int, left: np.ndarray, right: np.ndarray,
@@ -324,6 +328,11 @@ class Tracker:
         pred = np.ceil(np.log(np.maximum(maxd[vi], 1e-6) / dist[vi]) / np.log(sf))
         pred = np.clip(pred, 0, self.ex.n_levels - 1).astype(np.int64)
         rad = radius_px * self.ex.scales[pred]
+        if self.cfg.compiled_search and track_kernels.AVAILABLE:
+            bq, bk = track_kernels.project_search(
+                f.keypoints, f.levels, f.descriptors, frame.right_x, uvr[vi, :2], uvr[vi, 2],
+                pred, rad, desc[vi], max_hamming, ratio)
+            return vi[bq], bk, vi
         kp_xy = f.keypoints.astype(np.float64)
         kp_lv = f.levels.astype(np.int64)
         qis, kjs = [], []
