@@ -115,3 +115,26 @@ def test_numpy_fallback_without_numba() -> None:
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+@settings(max_examples=15, deadline=None)
+@given(graphs, st.integers(1, 4), st.integers(1, 3))
+def test_compiled_bruteforce_problem1_equals_numpy(spec: tuple[int, int], l_loc: int,
+                                                   l_f: int) -> None:
+    from types import SimpleNamespace
+
+    from slam.selection.base import get_policy
+
+    n, seed = spec
+    g = random_graph(n + 5, seed, extra=0.3)
+    ids = list(range(n + 5))
+    k, cands, pool = ids[-1], ids[5:-1], ids[:5]
+    cfg = SimpleNamespace(bruteforce_max_combinations=10**6)
+    got = {}
+    for compiled in (True, False):
+        bf = get_policy("bruteforce", cfg)
+        bf.compiled = compiled
+        got[compiled] = bf.select_local(g, k, cands, pool, l_loc, l_f)
+    assert got[True].unc == pytest.approx(got[False].unc, abs=1e-9)
+    assert got[True].stats["n_combinations"] == got[False].stats["n_combinations"]
+    assert len(got[True].local) - 1 <= l_loc and len(got[True].fixed) <= l_f

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from slam.selection import kernels
 from slam.selection.base import POLICY_MODULES, get_policy
 from slam.selection.bruteforce import TooManyCombinationsError, batch_logdet
 from slam.selection.graphgen import RunModel, grow_graph
@@ -129,8 +130,11 @@ def _summary(v: list[float]) -> dict[str, Any]:
 
 
 def bruteforce_gaps(full: PoseGraph | None, quick: bool, tiny: bool = False,
-                    cap: int = 2_000_000) -> dict[str, Any]:
-    """The gap study (module docstring). `full` None = generated families."""
+                    cap: int | None = None) -> dict[str, Any]:
+    """The gap study (module docstring). `full` None = generated families. `cap`: brute-force
+    combination cap (default 25 M with the compiled enumeration, else 2 M)."""
+    if cap is None:
+        cap = 25_000_000 if kernels.AVAILABLE else 2_000_000
     cases3 = [(12, 5), (16, 6), (20, 8)] if not quick else [(12, 5), (16, 6)]
     cases1 = [(10, 4, 3), (12, 5, 3)] if not quick else [(10, 4, 3)]
     seeds, n_snap, n_kf = ((0, 1), 6, 300) if not quick else ((0,), 3, 220)

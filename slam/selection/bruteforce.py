@@ -14,7 +14,10 @@ Upload (Problem 2): every subset of the reachable candidates (see adaptslam.uplo
 the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins.
 
 The search refuses (ValueError stating the count) when the number of combinations exceeds
-`cfg.bruteforce_max_combinations`. Evaluation is batched: Cholesky of stacks of matrices.
+`cfg.bruteforce_max_combinations` (for Problem 1 the count is exact: each K_loc only
+enumerates the anchors adjacent to it). Evaluation is batched: Cholesky of stacks of
+matrices; Problem 1's joint enumeration runs compiled (kernels.bf_joint_block) when numba is
+importable, in the same order (first strict maximum wins).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from slam.selection import kernels
 from slam.selection.adaptslam import upload_problem
 from slam.selection.base import (
     FIXED_RULE_ORBSLAM3,
@@ -86,6 +90,7 @@ class Policy:
 
     def __init__(self, cfg: Any) -> None:
         self.max_combinations = int(cfg.bruteforce_max_combinations)
+        self.compiled = True      # Problem 1 enumeration in kernels.bf_joint_block if importable
 
     def _check(self, count: int, what: str) -> None:
         if count > self.max_combinations:
@@ -137,6 +142,13 @@ class Policy:
                 i = int(np.argmax(lds))
                 if lds[i] > best_ld:
                     best_ld, best_loc, best_fix = float(lds[i]), tuple(block[i]), ()
+                continue
+            if kernels.AVAILABLE and self.compiled:
+                ld_b, i_b, c_b, n_b = kernels.bf_joint_block(W, wa, Wfr, block, l_f)
+                count += int(n_b)
+                if i_b >= 0 and ld_b > best_ld:
+                    best_ld, best_loc = float(ld_b), tuple(block[i_b].tolist())
+                    best_fix = tuple(rel[j] for j in c_b.tolist() if j >= 0)
                 continue
             for row in block:
                 adj = [j for j in range(len(rel)) if Wfr[row, j].any()]

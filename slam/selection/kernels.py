@@ -522,6 +522,76 @@ def lazy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int) -> tuple[list[int], f
 
 
 @njit
+def bf_joint_block(W: np.ndarray, wa: np.ndarray, Wfr: np.ndarray, block: np.ndarray, l_f: int
+                   ) -> tuple[float, int, np.ndarray, int]:
+    """Brute force for Problem 1 over the K_loc rows of `block` (N, r) (universe indices):
+    for each row, every K_fixed of size min(l_f, #adjacent anchors) among the anchors (columns
+    of Wfr) adjacent to that row, in lexicographic order, log det by Cholesky. Returns (best
+    log det, its row, its anchor columns (padded with −1), number of evaluated sets); the
+    first strict maximum wins (bruteforce.py's order)."""
+    N, r = block.shape
+    nA = Wfr.shape[1]
+    P = np.empty((r + 1, r + 1))
+    base = np.empty((r, r))
+    adj = np.empty(nA, dtype=np.int64)
+    comb = np.empty(max(l_f, 1), dtype=np.int64)
+    best = -math.inf
+    best_row = -1
+    best_c = -np.ones(max(l_f, 1), dtype=np.int64)
+    count = 0
+    for row in range(N):
+        for i in range(r):                       # Ĩ(K_loc) with k anchored
+            u = block[row, i]
+            deg = wa[u]
+            for j in range(r):
+                x = W[u, block[row, j]]
+                deg += x
+                base[i, j] = -x
+            base[i, i] = deg
+        na = 0
+        for a in range(nA):
+            hit = False
+            for i in range(r):
+                if Wfr[block[row, i], a] > 0.0:
+                    hit = True
+                    break
+            if hit:
+                adj[na] = a
+                na += 1
+        q = min(l_f, na)
+        for t in range(q):
+            comb[t] = t
+        while True:
+            for i in range(r):
+                for j in range(i, r):
+                    P[i, j] = base[i, j]
+                extra = 0.0
+                u = block[row, i]
+                for t in range(q):
+                    extra += Wfr[u, adj[comb[t]]]
+                P[i, i] += extra
+            ok, ld = _chol(P, r)
+            if not ok:
+                ld = -math.inf
+            count += 1
+            if ld > best:
+                best = ld
+                best_row = row
+                best_c[:] = -1
+                for t in range(q):
+                    best_c[t] = adj[comb[t]]
+            t = q - 1                             # next combination (lexicographic)
+            while t >= 0 and comb[t] == na - q + t:
+                t -= 1
+            if t < 0:
+                break
+            comb[t] += 1
+            for t2 in range(t + 1, q):
+                comb[t2] = comb[t2 - 1] + 1
+    return best, best_row, best_c, count
+
+
+@njit
 def eval_pairs(W: np.ndarray, wa: np.ndarray, B: np.ndarray, F: np.ndarray, ld: float,
                cands: np.ndarray, mode: int, reps: int) -> float:
     """Benchmark helper: evaluate the gain of every candidate in `cands` for the free set F
@@ -569,7 +639,7 @@ def cache_stats() -> dict[str, int]:
     """Numba on-disk cache hits/misses of this process, summed over the kernels."""
     hits = misses = 0
     if AVAILABLE:
-        for f in (grow_kernel, lazy_anchors_kernel, eval_pairs):
+        for f in (grow_kernel, lazy_anchors_kernel, eval_pairs, bf_joint_block):
             hits += sum(f.stats.cache_hits.values())
             misses += sum(f.stats.cache_misses.values())
     return {"cache_hits": hits, "cache_misses": misses}
@@ -590,6 +660,7 @@ def warm_up() -> float:
         run(W, wa, 1, B0, math.log(8.0), max_add=None, costs=np.ones(3), budget=2.0, H=2,
             l_thr=30, nb_beam=1, mode=mode)
     lazy_anchors(np.array([[4.0, -1.0], [-1.0, 3.0]]), np.array([[1.0, 0.0], [2.0, 1.0]]), 1)
+    bf_joint_block(W, wa, np.array([[1.0], [0.0], [2.0]]), np.array([[0, 1], [1, 2]]), 1)
     for mode in (MODE_REUSE, MODE_DIRECT):
         eval_pairs(W, wa, np.array([[0.2]]), np.array([1]), math.log(5.0), np.array([0, 2]),
                    mode, 1)
