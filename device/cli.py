@@ -65,13 +65,15 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return o
 
 
-def build_edge_link(cfg: Any, cam: Any, telemetry: Any) -> tuple[Any, list[Any]]:
-    """(EdgeLink or None, resources to close) for cfg.run.edge."""
+def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
+                    imu: Any = None) -> tuple[Any, list[Any]]:
+    """(EdgeLink or None, resources to close) for cfg.run.edge; `imu`: the ImuCalib that
+    stereo-inertial uploads carry (device.uploader.imu_calib)."""
     if cfg.run.edge == "none":
         return None, []
     from device.uploader import CameraInfo
 
-    info = CameraInfo.from_camera(cam)
+    info = CameraInfo.from_camera(cam, imu if cfg.run.mode == "stereo-inertial" else None)
     if cfg.run.edge == "inproc":
         # the in-process edge lives in experiments/ (device and edge never import each other)
         from experiments.inproc_edge import InProcEdgeLink
@@ -113,7 +115,7 @@ def _main(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = load_config(args.config, _overrides(args))
     seq = load_sequence(cfg.run.sequence)
-    cam, _ = camera_of(seq)
+    cam, rect = camera_of(seq)
     out = args.out or results_root() / "runs" / (
         f"{seq.name}-{cfg.run.mode}-{cfg.run.policy}-{time.strftime('%Y%m%d-%H%M%S')}")
     telemetry = None
@@ -126,7 +128,13 @@ def _main(args: argparse.Namespace) -> int:
         mg = open_session(z.mgmt_listen, z.mgmt_connect)
         closers.append(mg)
         telemetry = ZenohTelemetrySink(mg, "device", z.device_id)
-    link, more = build_edge_link(cfg, cam, telemetry)
+    imu = None
+    if cfg.run.mode == "stereo-inertial" and cfg.run.edge != "none":
+        from device.uploader import imu_calib
+        from slam.imu import GRAVITY
+
+        imu = imu_calib(rect.T_B_C0rect, seq.calib.imu, GRAVITY)
+    link, more = build_edge_link(cfg, cam, telemetry, imu)
     closers = more + closers
     try:
         summary = run_device(cfg, out, link, telemetry, sequence=seq,

@@ -44,6 +44,7 @@ import numpy as np
 from wire import keys
 from wire.imu import GTSAM_TO_PHI_V_P, compose
 from wire.schemas import (
+    ImuCalib,
     ImuDelta,
     KeyframeUpload,
     KfAck,
@@ -71,7 +72,8 @@ class EdgeLink(Protocol):
 
 @dataclass
 class CameraInfo:
-    """Rectified left camera intrinsics (px), stereo baseline (m), image size (px)."""
+    """Rectified left camera intrinsics (px), stereo baseline (m), image size (px); `imu`:
+    the camera–IMU calibration sent with every keyframe of a stereo-inertial device."""
 
     fx: float
     fy: float
@@ -80,12 +82,21 @@ class CameraInfo:
     baseline_m: float
     width: int
     height: int
+    imu: ImuCalib | None = None
 
     @classmethod
-    def from_camera(cls, cam: Any) -> CameraInfo:
+    def from_camera(cls, cam: Any, imu: ImuCalib | None = None) -> CameraInfo:
         """From slam.camera.StereoCamera (fx, fy, cx, cy, baseline, width, height)."""
         return cls(float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
-                   float(cam.baseline), int(cam.width), int(cam.height))
+                   float(cam.baseline), int(cam.width), int(cam.height), imu)
+
+
+def imu_calib(T_B_C: np.ndarray, noise: Any, gravity: float = 9.81) -> ImuCalib:
+    """ImuCalib of a stereo-inertial device: T_B_C = body ← rectified left camera
+    (StereoRectification.T_B_C0rect), noise with gyro_walk / acc_walk (the calibration's
+    ImuNoise), the device's world z-up with gravity (0, 0, −g) (slam.imu)."""
+    return ImuCalib(np.asarray(T_B_C, np.float64), np.array([0.0, 0.0, -float(gravity)]),
+                    float(noise.gyro_walk), float(noise.acc_walk))
 
 
 def imu_delta_of(kf: Any) -> ImuDelta | None:
@@ -117,7 +128,8 @@ def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_
         T_w_c=np.asarray(kf.T_w_c, np.float64), keypoints=np.asarray(kf.keypoints, np.float32),
         descriptors=np.asarray(kf.descriptors, np.uint8), depth=np.asarray(kf.depth, np.float32),
         covis=cov, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, baseline_m=cam.baseline_m,
-        width=cam.width, height=cam.height, imu=imu_delta_of(kf) if imu is True else imu or None)
+        width=cam.width, height=cam.height, imu=imu_delta_of(kf) if imu is True else imu or None,
+        imu_cal=cam.imu)
 
 
 @dataclass

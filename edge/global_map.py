@@ -1,5 +1,10 @@
 """One device's global map on the edge: keyframes K_g,edge, loops, pose graph, map versions.
 
+Graph: GlobalPoseGraph (camera poses, visual factors) for a stereo device; VIPoseGraph (body
+poses + IMU factors, edge.vi_graph) when the device's first keyframe carries an ImuCalib
+(stereo-inertial). IMU deltas the map cannot use (no calibration, or a calibration differing
+from the first one) are counted in `imu_ignored`.
+
 A map version is a numbered set of keyframe pose changes: `new_version()` compares the current
 optimised poses with what the last version published and records every keyframe that is new or
 moved (> `move_m` metres or > `move_rad` radians) under the next version number. The device
@@ -12,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from edge.vi_graph import VIPoseGraph
 from slam.global_pose_graph import GlobalPoseGraph
 from slam.loop_closure import LoopCandidate, LoopDetector, verify_pnp
 from wire.schemas import KeyframeUpload
@@ -50,7 +56,8 @@ class DeviceMap:
         self.device_id = device_id
         self.p = params or MapParams()
         self.kfs: dict[int, KeyframeUpload] = {}
-        self.graph = GlobalPoseGraph()
+        self.graph: GlobalPoseGraph | VIPoseGraph = GlobalPoseGraph()
+        self.imu_ignored = 0
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
         self._hyp: list[tuple[LoopCandidate, bool]] = []   # recent hypotheses, (loop, used)
@@ -86,7 +93,14 @@ class DeviceMap:
             if other not in self.kfs and other != kf.kf_id:
                 self._wanted.setdefault(other, {})[kf.kf_id] = w
         self.kfs[kf.kf_id] = kf
-        self.graph.add_keyframe(kf.kf_id, kf.T_w_c, covis)
+        if len(self.graph) == 0 and kf.imu_cal is not None:
+            self.graph = VIPoseGraph(kf.imu_cal)
+        g = self.graph
+        if isinstance(g, VIPoseGraph) and (kf.imu_cal is None or g.calib.matches(kf.imu_cal)):
+            g.add_keyframe(kf.kf_id, kf.T_w_c, covis, imu=kf.imu, t_ns=kf.t_ns)
+        else:
+            self.imu_ignored += kf.imu is not None
+            g.add_keyframe(kf.kf_id, kf.T_w_c, covis)
         found: list[LoopCandidate] = []
         if detect and self.p.detect_loops:
             recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
@@ -148,6 +162,13 @@ class DeviceMap:
         """Add a loop constraint to the graph."""
         self.graph.add_loop(a, b, T_a_b)
         self.loops.append((a, b))
+
+    def imu_counts(self) -> tuple[int, int, int]:
+        """(IMU factors in the graph, IMU deltas refused by it, IMU deltas ignored)."""
+        g = self.graph
+        if isinstance(g, VIPoseGraph):
+            return len(g.imu_edges), sum(g.imu_rejected.values()), self.imu_ignored
+        return 0, 0, self.imu_ignored
 
     def optimise(self, n_iter: int = 1) -> None:
         """Run iSAM2 on whatever was added."""

@@ -6,7 +6,9 @@ Transport-agnostic: it talks to a `wire.transport.Endpoint` (Zenoh or the in-pro
 publish a new map version, downlink to devices behind, free devices silent for longer than
 `device_timeout_s`). Both must be called from ONE thread (the Zenoh runner queues incoming
 messages to its worker; the in-process link calls them synchronously). A bad message is
-counted (by reason) and logged, never raised.
+counted (by reason) and logged, never raised. IMU deltas of stored keyframes are counted as
+imu_factors (in a device's VI graph), imu_rejected (refused by it, edge.vi_graph) or
+imu_ignored (no camera–IMU calibration in the uploads).
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ log = logging.getLogger(__name__)
 
 COUNTERS = ("rx_msgs", "rx_bytes", "rejected", "rejected_decode", "rejected_version",
             "rejected_key", "rejected_type", "duplicates", "stored", "loops", "versions",
-            "downlinks", "acks", "map_acks", "devices_freed", "devices_loaded", "handler_errors")
+            "downlinks", "acks", "map_acks", "devices_freed", "devices_loaded", "handler_errors",
+            "imu_factors", "imu_rejected", "imu_ignored")
 
 
 @dataclass
@@ -168,8 +171,12 @@ class EdgeService:
         else:
             self.store.add_keyframe(kf.device_id, kf.kf_id, raw)   # durable before ack
             t0 = time.perf_counter()
+            before = m.imu_counts()
             loops = m.insert(kf)
             self.counters["stored"] += 1
+            for name, a, b in zip(("imu_factors", "imu_rejected", "imu_ignored"), before,
+                                  m.imu_counts(), strict=True):
+                self.counters[name] += b - a
             self._tel(m, "kf_event", {"kf_id": kf.kf_id, "event": "received"})
             for lc in loops:
                 self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,

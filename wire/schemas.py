@@ -1,6 +1,6 @@
 """All message schemas of the testbed (DESIGN §6), versioned msgpack maps.
 
-Every message is a msgpack map {"v": SCHEMA_VERSION, "t": <type tag>, ...fields}. Arrays are
+Every message is a msgpack map {"v": <schema version>, "t": <type tag>, ...fields}. Arrays are
 raw little-endian bytes + dtype + shape (wire.codec). `decode(b)` dispatches on the tag and
 validates every field strictly (types, sizes, ranges, max lengths), raising `WireError`
 (a ValueError) naming the field; an unknown version raises `WireVersionError` (a WireError).
@@ -21,6 +21,17 @@ Compact encodings (the 40 KB target at 1000 features):
 IMU choice: preintegrated deltas (ΔR, Δv, Δp, Δt, biases, 9×9 covariance of [δφ, δv, δp])
 from the previous *uploaded* keyframe `imu.prev_kf_id` to this one (wire.imu composes the
 per-keyframe deltas when intermediate keyframes were not uploaded).
+    imu_cal     optional (v2) fixed-width float64 block (ImuCalib.pack): camera–IMU extrinsic
+                T_b_c, gravity in the device's world frame, bias random walks — what the
+                edge needs to turn `imu` into an IMU factor on body poses; sent with every
+                keyframe of a stereo-inertial device (a message is self-contained, as the
+                edge stores and replays raw messages).
+
+Versions: this code reads every version in SUPPORTED_VERSIONS; SCHEMA_VERSION is the newest.
+v2 = v1 + the optional `imu_cal` field of keyframe uploads (a v1 message carrying it is
+rejected); all other layouts are identical. A writer uses the lowest version that expresses the
+message — v2 only for a keyframe carrying `imu_cal` — so stereo traffic stays byte-identical
+to v1 (older readers keep working) and stored v1 messages still decode.
 
 `encoded_size(msg)` is the exact byte count that goes on the wire (the `d` of Problem 2).
 """
@@ -50,12 +61,14 @@ from wire.keys import check_device_id
 
 __all__ = [
     "KF_PX_SCALE", "MAX_COVIS", "MAX_FEATURES", "MAX_MAP_KEYFRAMES", "SCHEMA_VERSION",
-    "TELEMETRY_KINDS", "ImuDelta", "KeyframeUpload", "KfAck", "MapAck", "MapDownlink",
-    "Telemetry", "WireError", "WireVersionError", "decode", "decode_telemetry", "encode",
-    "encode_telemetry", "encoded_size",
+    "SUPPORTED_VERSIONS", "TELEMETRY_KINDS", "ImuCalib", "ImuDelta", "KeyframeUpload", "KfAck",
+    "MapAck", "MapDownlink", "Telemetry", "WireError", "WireVersionError", "decode",
+    "decode_telemetry", "encode", "encode_telemetry", "encoded_size",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
+_V1 = 1                      # layouts unchanged since v1 are written as v1
 MAX_FEATURES = 8000
 MAX_COVIS = 2000
 MAX_MAP_KEYFRAMES = 100_000
@@ -63,6 +76,7 @@ MAX_ID = (1 << 53) - 1
 KF_PX_SCALE = 16.0          # keypoint fixed point: 1/16 pixel
 MAX_DEPTH_M = 1000.0
 IMU_BLOCK = 1 + 1 + 9 + 3 + 3 + 3 + 3 + 81   # prev id, dt, dR, dv, dp, bg, ba, cov(9x9)
+IMU_CAL_BLOCK = 16 + 3 + 2                     # T_b_c (4x4), gravity_w, gyro/acc walks
 
 TELEMETRY_KINDS: dict[str, tuple[str, ...]] = {
     "pose": ("frame", "t_s", "T_w_b", "tracked"),
@@ -79,12 +93,14 @@ TELEMETRY_KINDS: dict[str, tuple[str, ...]] = {
 TELEMETRY_ROLES = ("device", "edge", "netem")
 
 
-def _header(obj: dict[str, Any], tag: str) -> None:
+def _header(obj: dict[str, Any], tag: str) -> int:
     v = obj.get("v")
     if isinstance(v, bool) or not isinstance(v, int):
         raise WireError(f"{tag}.v: missing or not an integer schema version")
-    if v != SCHEMA_VERSION:
-        raise WireVersionError(f"{tag}.v: unknown schema version {v} (this is {SCHEMA_VERSION})")
+    if v not in SUPPORTED_VERSIONS:
+        raise WireVersionError(f"{tag}.v: unknown schema version {v} (this reads "
+                               f"{list(SUPPORTED_VERSIONS)})")
+    return v
 
 
 def _dev(obj: dict[str, Any], where: str) -> str:
@@ -129,14 +145,55 @@ class ImuDelta:
         if not 0 < b[1] <= 3600:
             raise WireError(f"{w}.dt_s: {b[1]} outside (0, 3600]")
         dR = b[2:11].reshape(3, 3)
-        if np.max(np.abs(dR)) > 1.001 or not np.allclose(dR @ dR.T, np.eye(3), atol=1e-3):
+        if np.max(np.abs(dR)) > 1.001 or not np.allclose(dR @ dR.T, np.eye(3), atol=1e-3) \
+                or np.linalg.det(dR) <= 0:
             raise WireError(f"{w}.dR: not a rotation")
         cov = b[23:].reshape(9, 9)
         if np.max(np.abs(b[11:])) > 1e12 or not np.allclose(
                 cov, cov.T, atol=1e-9 + 1e-6 * np.max(np.abs(cov))):
             raise WireError(f"{w}: values beyond 1e12 or covariance not symmetric")
+        try:   # an IMU factor's noise model needs Σ ≻ 0
+            np.linalg.cholesky(0.5 * (cov + cov.T))
+        except np.linalg.LinAlgError:
+            raise WireError(f"{w}.cov: not positive definite") from None
         return cls(int(pid), float(b[1]), dR.copy(), b[11:14].copy(), b[14:17].copy(),
                    b[17:20].copy(), b[20:23].copy(), cov.copy())
+
+
+@dataclass
+class ImuCalib:
+    """What turns an ImuDelta into an IMU factor (v2): T_b_c (4×4) body/IMU ← rectified left
+    camera (the pose of the camera in the IMU frame), gravity_w (m/s², world frame of the
+    uploaded poses, e.g. (0, 0, −9.81) for a z-up gravity-aligned world), gyro_walk
+    (rad/s²/√Hz) and acc_walk (m/s³/√Hz) the continuous-time bias random walks."""
+
+    T_b_c: np.ndarray
+    gravity_w: np.ndarray
+    gyro_walk: float
+    acc_walk: float
+
+    def pack(self) -> np.ndarray:
+        """Fixed-width float64 block of IMU_CAL_BLOCK values."""
+        return np.concatenate([np.ravel(self.T_b_c), self.gravity_w,
+                               [self.gyro_walk, self.acc_walk]]).astype(np.float64)
+
+    @classmethod
+    def unpack(cls, b: np.ndarray, w: str) -> ImuCalib:
+        """Inverse of pack, with validation (rigid extrinsic, |g| in [1, 100] m/s², walks in
+        (0, 10])."""
+        if not np.all(np.isfinite(b)):
+            raise WireError(f"{w}: non-finite value")
+        T = check_pose(b[:16].reshape(4, 4).copy(), f"{w}.T_b_c")
+        g = b[16:19].copy()
+        if not 1.0 <= float(np.linalg.norm(g)) <= 100.0:
+            raise WireError(f"{w}.gravity_w: |g| = {np.linalg.norm(g):.3g} outside [1, 100]")
+        if not (0 < b[19] <= 10 and 0 < b[20] <= 10):
+            raise WireError(f"{w}: random walks must be in (0, 10]")
+        return cls(T, g, float(b[19]), float(b[20]))
+
+    def matches(self, other: ImuCalib, tol: float = 1e-9) -> bool:
+        """Same calibration (within tol)."""
+        return bool(np.allclose(self.pack(), other.pack(), atol=tol, rtol=0))
 
 
 @dataclass
@@ -162,13 +219,15 @@ class KeyframeUpload:
     height: int
     imu: ImuDelta | None = None
     point_ids: np.ndarray | None = None
+    imu_cal: ImuCalib | None = None
     TAG = "kf"
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map (see module docstring for the compact encodings)."""
         kp = np.clip(np.rint(np.asarray(self.keypoints, np.float64) * KF_PX_SCALE), 0, 65535)
         o: dict[str, Any] = {
-            "v": SCHEMA_VERSION, "t": self.TAG, "device_id": self.device_id,
+            "v": SCHEMA_VERSION if self.imu_cal is not None else _V1, "t": self.TAG,
+            "device_id": self.device_id,
             "kf_id": int(self.kf_id), "t_ns": int(self.t_ns),
             "T_w_c": arr(self.T_w_c, "<f8"), "kp": arr(kp, "<u2"),
             "desc": arr(self.descriptors, "|u1"), "depth": arr(self.depth, "<f2"),
@@ -181,6 +240,8 @@ class KeyframeUpload:
             o["imu"] = arr(self.imu.pack(), "<f8")
         if self.point_ids is not None:
             o["pids"] = arr(self.point_ids, "<i8")
+        if self.imu_cal is not None:
+            o["imu_cal"] = arr(self.imu_cal.pack(), "<f8")
         return o
 
     @classmethod
@@ -214,15 +275,27 @@ class KeyframeUpload:
         if "imu" in o:
             imu = ImuDelta.unpack(get_arr(o, "imu", w, "<f8", (IMU_BLOCK,)), f"{w}.imu")
         pids = get_arr(o, "pids", w, "<i8", (n,)) if "pids" in o else None
-        extra = set(o) - {"v", "t", "device_id", "kf_id", "t_ns", "T_w_c", "kp", "desc",
-                          "depth", "covis", "cam", "wh", "imu", "pids"}
+        kf_id = get_int(o, "kf_id", w, 0, MAX_ID)
+        if imu is not None and imu.prev_kf_id == kf_id:
+            raise WireError(f"{w}.imu.prev_kf_id: the delta refers to the keyframe itself")
+        known = {"v", "t", "device_id", "kf_id", "t_ns", "T_w_c", "kp", "desc", "depth",
+                 "covis", "cam", "wh", "imu", "pids"}
+        imu_cal = None
+        version = _header(o, w)
+        if version >= 2:
+            known.add("imu_cal")
+            if "imu_cal" in o:
+                imu_cal = ImuCalib.unpack(get_arr(o, "imu_cal", w, "<f8", (IMU_CAL_BLOCK,)),
+                                          f"{w}.imu_cal")
+        extra = set(o) - known
         if extra:
-            raise WireError(f"{w}: unknown fields {sorted(extra)}")
+            raise WireError(f"{w}: unknown fields {sorted(extra)} (schema v{version})")
         return cls(
-            device_id=_dev(o, w), kf_id=get_int(o, "kf_id", w, 0, MAX_ID),
+            device_id=_dev(o, w), kf_id=kf_id,
             t_ns=get_int(o, "t_ns", w, 0, (1 << 63) - 1), T_w_c=T, keypoints=kpf,
             descriptors=desc, depth=depth, covis=covis, fx=cam[0], fy=cam[1], cx=cam[2],
-            cy=cam[3], baseline_m=cam[4], width=wh[0], height=wh[1], imu=imu, point_ids=pids)
+            cy=cam[3], baseline_m=cam[4], width=wh[0], height=wh[1], imu=imu, point_ids=pids,
+            imu_cal=imu_cal)
 
     def points_cam(self) -> tuple[np.ndarray, np.ndarray]:
         """(indices with depth, (m,3) points in the camera frame, metres)."""
@@ -245,7 +318,7 @@ class KfAck:
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map."""
-        return {"v": SCHEMA_VERSION, "t": self.TAG, "device_id": self.device_id,
+        return {"v": _V1, "t": self.TAG, "device_id": self.device_id,
                 "ids": arr(np.asarray(self.kf_ids, np.int64), "<i8"),
                 "map_version": int(self.map_version), "n_stored": int(self.n_stored)}
 
@@ -271,7 +344,7 @@ class MapAck:
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map."""
-        return {"v": SCHEMA_VERSION, "t": self.TAG, "device_id": self.device_id,
+        return {"v": _V1, "t": self.TAG, "device_id": self.device_id,
                 "map_version": int(self.map_version), "seq_time_s": float(self.seq_time_s)}
 
     @classmethod
@@ -298,7 +371,7 @@ class MapDownlink:
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map."""
-        return {"v": SCHEMA_VERSION, "t": self.TAG, "device_id": self.device_id,
+        return {"v": _V1, "t": self.TAG, "device_id": self.device_id,
                 "version": int(self.version), "base_version": int(self.base_version),
                 "ids": arr(np.asarray(self.kf_ids, np.int64), "<i8"),
                 "T_w_c": arr(np.asarray(self.T_w_c, np.float64).reshape(-1, 4, 4), "<f8"),
@@ -336,7 +409,7 @@ class Telemetry:
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map."""
-        return {"v": SCHEMA_VERSION, "t": self.TAG, "role": self.role,
+        return {"v": _V1, "t": self.TAG, "role": self.role,
                 "device_id": self.device_id, "kind": self.kind,
                 "seq_time_s": float(self.seq_time_s), "wall_time_s": float(self.wall_time_s),
                 "payload": self.payload}

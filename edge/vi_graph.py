@@ -1,0 +1,364 @@
+"""The edge's global map of a stereo-inertial device: a visual-inertial pose graph (iSAM2).
+
+It keeps the factors of slam.global_pose_graph.GlobalPoseGraph (covisibility/odometry
+between-factors from the device's estimates, PnP loops with a Huber kernel, a prior on the
+first keyframe) and adds the IMU preintegration each upload carries (the paper's VI global map;
+GTSAM's ImuFactorsExample; ORB-SLAM3's inertial edges between consecutive keyframes).
+
+Frames. Uploads carry T_w_c (world ← rectified left camera). The pose variables are the IMU's
+own poses X_k = T_w_b = T_w_c · T_c_b (T_c_b = T_b_c⁻¹, ImuCalib from the upload), since the
+IMU factor relates body poses. A camera-relative measurement T_ci_cj becomes
+T_bi_bj = T_b_c T_ci_cj T_c_b with covariance Σ_b = Ad(T_b_c) Σ_c Ad(T_b_c)ᵀ (GTSAM's right
+perturbation, [rot, trans]); `poses()` converts back to T_w_c.
+
+Variables: X(k) = k (Pose3, the keyframe id, as GlobalPoseGraph), and for keyframes an IMU
+delta touches V(k) = symbol('v', k) (IMU velocity in the world, m/s) and B(k) = symbol('b', k)
+(imuBias.ConstantBias: acc m/s², gyro rad/s).
+
+Per IMU delta i→k (wire.schemas.ImuDelta: ΔR, Δv, Δp, Δt, linearisation bias, Σ of [δφ, δv, δp]):
+- gtsam.ImuFactor(X_i, V_i, X_k, V_k, B_i) on a PreintegratedImuMeasurements that reproduces the
+  uploaded ΔR, Δv, Δp, Δt exactly (`preintegration_of`; GTSAM's Python API has no constructor
+  from stored deltas), its noise model replaced by the uploaded Σ in GTSAM's [rot, pos, vel]
+  order. Its bias Jacobians are those of the synthetic samples (constant rate, linearly varying
+  specific force), not of the real ones: against re-preintegrating the real V1_01 samples, the
+  first-order bias correction is off by ≤ 0.03 mm / 0.3 mm/s over 0.25 s for a bias change of
+  0.05 m/s² or 0.005 rad/s, and by ≤ 2.3 mm / 5 mm/s over 1 s (experiments.edge_vi_bench);
+- BetweenFactorConstantBias(B_i, B_k, 0), σ = random walk · √Δt;
+- a prior on the first bias of each bias chain, at the uploaded linearisation bias
+  (σ `bias_prior_acc` m/s², `bias_prior_gyro` rad/s). No velocity prior is needed:
+  p_k − p_i − v_i Δt − ½ g Δt² = R_i Δp fixes v_i from the poses.
+
+Difference to GlobalPoseGraph: its fallback link to the nearest earlier keyframe (the device's
+own relative pose at full weight, added even with no shared map point) is left out when an IMU
+factor from an earlier keyframe ends at the new one — across a covisibility gap the edge relies
+on the IMU, not on the device's estimate. The graph stays connected either way.
+
+A delta whose start keyframe is not on the edge yet (out-of-order arrival) waits for it; its
+keyframe gets the fallback link as a stand-in, removed from iSAM2 in the update that adds the
+IMU factor once the start keyframe arrives (a component held only by a weak prior would be
+ill-conditioned next to the IMU factors' information, ~1e10).
+A delta is refused and counted in `imu_rejected[reason]` when it runs backwards in time
+("order"), its Δt disagrees with the keyframes' timestamps by more than `dt_tol_s` ("dt"), its
+interval overlaps an IMU factor already in the graph ("overlap": no double counting), or its Σ
+is numerically singular ("cov").
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import gtsam
+import numpy as np
+
+from wire.imu import GTSAM_TO_PHI_V_P
+from wire.schemas import ImuCalib, ImuDelta
+
+
+def V(k: int) -> int:
+    """Velocity key of keyframe k."""
+    return gtsam.symbol("v", k)
+
+
+def B(k: int) -> int:
+    """Bias key of keyframe k."""
+    return gtsam.symbol("b", k)
+
+
+def _cov_noise(Ad: np.ndarray, rot_rad: float, trans_m: float) -> gtsam.noiseModel.Base:
+    """Gaussian noise of a diagonal camera-frame σ moved to the body frame by Ad."""
+    S = np.diag([rot_rad**2] * 3 + [trans_m**2] * 3)
+    C = Ad @ S @ Ad.T
+    return gtsam.noiseModel.Gaussian.Covariance(0.5 * (C + C.T))
+
+
+def preintegration_of(d: ImuDelta, gravity_w: np.ndarray,
+                      n_steps: int = 8) -> gtsam.PreintegratedImuMeasurements:
+    """A GTSAM preintegration with exactly d's ΔR, Δv, Δp, Δt and bias linearisation point.
+
+    Synthetic samples over n_steps equal steps h = Δt/n: gyro ω = Log(ΔR)/Δt (+ b_g), so
+    R_m = Exp(ω m h) and ΔR is exact; specific force a_m = a0 + c_m a1 (+ b_a), c_m centred,
+    with (a0, a1) solving the 6×6 linear system Δv = Σ R_m a_m h,
+    Δp = Σ R_m a_m h² (n − m − ½) (GTSAM's step: p += v h + ½ R a h², v += R a h)."""
+    n, dt = int(n_steps), float(d.dt_s)
+    h = dt / n
+    w = gtsam.Rot3.Logmap(gtsam.Rot3(d.dR)) / dt
+    Rs = [gtsam.Rot3.Expmap(w * h * m).matrix() for m in range(n)]
+    c = [(m - (n - 1) / 2) / n for m in range(n)]
+    wp = [h * h * (n - m - 0.5) for m in range(n)]
+    M = np.zeros((6, 6))
+    for R, cm, pm in zip(Rs, c, wp, strict=True):
+        M[:3, :3] += R * h
+        M[:3, 3:] += cm * R * h
+        M[3:, :3] += pm * R
+        M[3:, 3:] += pm * cm * R
+    x = np.linalg.solve(M, np.r_[d.dv, d.dp])
+    p = gtsam.PreintegrationParams(np.asarray(gravity_w, np.float64))
+    # sample noise only shapes the covariance, which the factor replaces by the uploaded Σ
+    p.setAccelerometerCovariance(np.eye(3) * 1e-6)
+    p.setGyroscopeCovariance(np.eye(3) * 1e-8)
+    p.setIntegrationCovariance(np.eye(3) * 1e-8)
+    pim = gtsam.PreintegratedImuMeasurements(p, gtsam.imuBias.ConstantBias(d.bias_a, d.bias_g))
+    for m in range(n):
+        pim.integrateMeasurement(x[:3] + c[m] * x[3:] + d.bias_a, w + d.bias_g, h)
+    return pim
+
+
+class VIPoseGraph:
+    """Incremental VI pose graph over keyframe ids (see module doc); same interface as
+    GlobalPoseGraph plus `imu` / `t_ns` in add_keyframe. Not thread-safe."""
+
+    def __init__(self, calib: ImuCalib, odo_rot_sigma: float = 0.01,
+                 odo_trans_sigma: float = 0.03, loop_rot_sigma: float = 0.005,
+                 loop_trans_sigma: float = 0.01, covis_ref: int = 50, max_links: int = 6,
+                 bias_prior_acc: float = 0.1, bias_prior_gyro: float = 0.01,
+                 dt_tol_s: float = 0.005):
+        self.calib = calib
+        self.T_b_c = np.asarray(calib.T_b_c, np.float64)
+        self.T_c_b = np.linalg.inv(self.T_b_c)
+        self._Ad = gtsam.Pose3(self.T_b_c).AdjointMap()
+        self.g = np.asarray(calib.gravity_w, np.float64)
+        self.odo = (odo_rot_sigma, odo_trans_sigma)
+        self.loop = (loop_rot_sigma, loop_trans_sigma)
+        self.covis_ref, self.max_links = covis_ref, max_links
+        self.bias_sigmas = np.array([bias_prior_acc] * 3 + [bias_prior_gyro] * 3)
+        self.dt_tol_s = dt_tol_s
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        self._isam = gtsam.ISAM2(params)
+        self._new: list[tuple[gtsam.NonlinearFactor, int | None]] = []   # (factor, stand-in of)
+        self._init = gtsam.Values()
+        self._stand_in: dict[int, list[int]] = {}     # kf → iSAM2 indices of its stand-in
+        self._drop: set[int] = set()                  # kfs whose stand-in goes next update
+        self.n_removed = 0
+        self._device_T: dict[int, np.ndarray] = {}    # device T_w_b
+        self._est: dict[int, np.ndarray] = {}         # estimated T_w_b
+        self._vel: dict[int, np.ndarray] = {}
+        self._bias: dict[int, gtsam.imuBias.ConstantBias] = {}
+        self._t_ns: dict[int, int] = {}
+        self._pending: dict[int, list[tuple[int, ImuDelta]]] = defaultdict(list)
+        self._intervals: list[tuple[int, int]] = []   # (t_i, t_k) ns of IMU factors
+        self.imu_edges: list[tuple[int, int]] = []
+        self.imu_rejected: dict[str, int] = defaultdict(int)
+        self.n_loops = 0
+        self.n_factors = 0
+
+    # ---------------------------------------------------------------- GlobalPoseGraph API
+    def __contains__(self, kf_id: object) -> bool:
+        return kf_id in self._device_T
+
+    def __len__(self) -> int:
+        return len(self._device_T)
+
+    def ids(self) -> list[int]:
+        """Keyframe ids in insertion order."""
+        return list(self._device_T)
+
+    def add_keyframe(self, kf_id: int, T_w_c_device: np.ndarray,
+                     covis: dict[int, int] | None = None, imu: ImuDelta | None = None,
+                     t_ns: int | None = None) -> None:
+        """Add a keyframe: device pose T_w_c, covisibility {other id: points}, its IMU delta
+        from `imu.prev_kf_id` (None: none) and its timestamp (ns; needed with any delta)."""
+        if kf_id in self._device_T:
+            return
+        T = np.asarray(T_w_c_device, np.float64) @ self.T_c_b
+        if t_ns is not None:
+            self._t_ns[kf_id] = int(t_ns)
+        imu_now: list[tuple[int, int, ImuDelta]] = []
+        awaiting = False      # its delta waits for a start keyframe that has not arrived
+        if imu is not None and t_ns is not None:
+            if imu.prev_kf_id in self._device_T:
+                imu_now.append((imu.prev_kf_id, kf_id, imu))
+            else:
+                self._pending[imu.prev_kf_id].append((kf_id, imu))
+                awaiting = True
+        elif imu is not None:
+            self.imu_rejected["no_time"] += 1
+        for later, d in self._pending.pop(kf_id, []):
+            imu_now.append((kf_id, later, d))
+        imu_now = [e for e in imu_now if self._accept(*e)]
+        # a bridge from this keyframe has come: the later keyframe's stand-in link goes
+        self._drop.update(k for _, k, _ in imu_now if k != kf_id)
+        links: dict[int, float] = {}
+        for other, w in sorted((covis or {}).items(), key=lambda x: -x[1]):
+            if other in self._device_T and w > 0 and len(links) < self.max_links:
+                links[int(other)] = float(w)
+        fallback = None
+        if not any(k == kf_id for _, k, _ in imu_now):   # GlobalPoseGraph's fallback link
+            earlier = [k for k in self._device_T if k < kf_id]
+            if earlier:
+                fallback = (max(earlier), float(self.covis_ref))
+            elif self._device_T:
+                fallback = (min(self._device_T), float(self.covis_ref) / 4)
+            if fallback is not None and fallback[0] in links:
+                fallback = None
+        if fallback is not None:
+            links[fallback[0]] = fallback[1]
+        if not self._device_T:
+            self._add(gtsam.PriorFactorPose3(kf_id, gtsam.Pose3(T),
+                                             _cov_noise(self._Ad, 1e-4, 1e-4)))
+            init = T
+        elif links:
+            ref = max(links, key=lambda k: links[k])
+            init = self._est[ref] @ np.linalg.inv(self._device_T[ref]) @ T
+        elif imu_now:
+            init = self._imu_init(kf_id, T, imu_now[0])
+        else:
+            init = T
+        for other, w in links.items():
+            T_o_k = np.linalg.inv(self._device_T[other]) @ T
+            s = float(np.sqrt(self.covis_ref / min(max(w, 1.0), self.covis_ref)))
+            stand_in = awaiting and fallback is not None and other == fallback[0]
+            self._add(gtsam.BetweenFactorPose3(
+                other, kf_id, gtsam.Pose3(T_o_k),
+                _cov_noise(self._Ad, self.odo[0] * s, self.odo[1] * s)),
+                kf_id if stand_in else None)
+            self.n_factors += 1
+        if not links and not imu_now and self._device_T:
+            self._add(gtsam.PriorFactorPose3(kf_id, gtsam.Pose3(T),
+                                             _cov_noise(self._Ad, 1.0, 10.0)))
+        self._init.insert(kf_id, gtsam.Pose3(init))
+        self._device_T[kf_id] = T
+        self._est[kf_id] = init
+        for i, k, d in imu_now:
+            self._add_imu(i, k, d)
+
+    def add_loop(self, a: int, b: int, T_a_b: np.ndarray) -> None:
+        """Loop constraint (T_a_b = pose of camera b in camera a's frame)."""
+        if a not in self._device_T or b not in self._device_T:
+            raise KeyError(f"loop {a}-{b}: keyframe not in the graph")
+        T = self.T_b_c @ np.asarray(T_a_b, np.float64) @ self.T_c_b
+        C = self._Ad @ np.diag([self.loop[0]**2] * 3 + [self.loop[1]**2] * 3) @ self._Ad.T
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(3.0),
+            gtsam.noiseModel.Gaussian.Covariance(0.5 * (C + C.T)))
+        self._add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(T), noise))
+        self.n_loops += 1
+        self.n_factors += 1
+
+    def update(self, n_iter: int = 1) -> None:
+        """Feed new factors/values to iSAM2 and iterate `n_iter` times."""
+        graph, tags = gtsam.NonlinearFactorGraph(), []
+        for f, tag in self._new:
+            if tag is None or tag not in self._drop:   # a stand-in dropped before it was sent
+                graph.add(f)
+                tags.append(tag)
+        remove = [i for k in self._drop for i in self._stand_in.pop(k, [])]
+        res = self._isam.update(graph, self._init, remove)
+        for tag, idx in zip(tags, res.getNewFactorsIndices(), strict=True):
+            if tag is not None:
+                self._stand_in.setdefault(tag, []).append(int(idx))
+        self.n_removed += len(remove) + len(self._new) - len(tags)
+        self._new, self._init, self._drop = [], gtsam.Values(), set()
+        for _ in range(max(0, n_iter - 1)):
+            self._isam.update()
+        est = self._isam.calculateEstimate()
+        for k in self._device_T:
+            if est.exists(k):
+                self._est[k] = est.atPose3(k).matrix()
+        for k in self._vel:
+            if est.exists(V(k)):
+                self._vel[k] = np.asarray(est.atVector(V(k)))
+                self._bias[k] = est.atConstantBias(B(k))
+
+    def pending(self) -> bool:
+        """True when factors were added since the last update()."""
+        return bool(self._new) or self._init.size() > 0 or bool(self._drop)
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """Current estimate T_w_c per keyframe id."""
+        return {k: T @ self.T_b_c for k, T in self._est.items()}
+
+    def device_pose(self, kf_id: int) -> np.ndarray:
+        """The pose T_w_c the device uploaded for kf_id."""
+        return self._device_T[kf_id] @ self.T_b_c
+
+    # ---------------------------------------------------------------- VI extras
+    def body_poses(self) -> dict[int, np.ndarray]:
+        """Current estimate T_w_b per keyframe id (copies)."""
+        return {k: T.copy() for k, T in self._est.items()}
+
+    def velocity(self, kf_id: int) -> np.ndarray | None:
+        """Estimated IMU velocity in the world (m/s), None without an IMU factor."""
+        v = self._vel.get(kf_id)
+        return None if v is None else v.copy()
+
+    def bias(self, kf_id: int) -> np.ndarray | None:
+        """Estimated bias [acc (m/s²), gyro (rad/s)], None without an IMU factor."""
+        b = self._bias.get(kf_id)
+        return None if b is None else np.r_[b.accelerometer(), b.gyroscope()]
+
+    def n_pending_imu(self) -> int:
+        """IMU deltas waiting for their start keyframe."""
+        return sum(len(v) for v in self._pending.values())
+
+    def isam(self) -> gtsam.ISAM2:
+        """The underlying iSAM2 (introspection: factors, marginals)."""
+        return self._isam
+
+    def _accept(self, i: int, k: int, d: ImuDelta) -> bool:
+        ti, tk = self._t_ns.get(i), self._t_ns.get(k)
+        reason = None
+        if ti is None or tk is None:
+            reason = "no_time"
+        elif tk <= ti:
+            reason = "order"
+        elif abs(d.dt_s - (tk - ti) * 1e-9) > self.dt_tol_s:
+            reason = "dt"
+        elif any(max(a, ti) < min(b, tk) - self.dt_tol_s * 1e9 for a, b in self._intervals):
+            reason = "overlap"
+        else:
+            ev = np.linalg.eigvalsh(0.5 * (d.cov + d.cov.T))
+            if ev[0] <= 1e-15 * ev[-1]:
+                reason = "cov"
+        if reason is not None:
+            self.imu_rejected[reason] += 1
+            return False
+        self._intervals.append((ti, tk))   # type: ignore[arg-type]
+        return True
+
+    def _imu_init(self, kf_id: int, T_b: np.ndarray, e: tuple[int, int, ImuDelta]) -> np.ndarray:
+        """Initial T_w_b of a keyframe linked only by IMU: the IMU prediction when the other
+        end has a velocity estimate, else the device's relative pose to it."""
+        i, k, d = e
+        other = i if k == kf_id else k
+        rel = self._est[other] @ np.linalg.inv(self._device_T[other]) @ T_b
+        if k != kf_id or i not in self._vel:
+            return rel
+        pim = preintegration_of(d, self.g)
+        nav = pim.predict(gtsam.NavState(gtsam.Pose3(self._est[i]), self._vel[i]),
+                          self._bias[i])
+        return nav.pose().matrix()
+
+    def _add_imu(self, i: int, k: int, d: ImuDelta) -> None:
+        Xi, Xk = self._est[i], self._est[k]
+        new_i, new_k = i not in self._vel, k not in self._vel
+        if new_i:
+            v_i = (Xk[:3, 3] - Xi[:3, 3] - 0.5 * self.g * d.dt_s**2
+                   - Xi[:3, :3] @ d.dp) / d.dt_s
+            self._new_nav(i, v_i, gtsam.imuBias.ConstantBias(d.bias_a, d.bias_g))
+        if new_k:
+            v_k = self._vel[i] + self.g * d.dt_s + Xi[:3, :3] @ d.dv
+            self._new_nav(k, v_k, self._bias[i])
+        if new_i and new_k:
+            self._add(gtsam.PriorFactorConstantBias(
+                B(i), gtsam.imuBias.ConstantBias(d.bias_a, d.bias_g),
+                gtsam.noiseModel.Diagonal.Sigmas(self.bias_sigmas)))
+        P = GTSAM_TO_PHI_V_P
+        cov = d.cov[np.ix_(P, P)]
+        f = gtsam.ImuFactor(i, V(i), k, V(k), B(i), preintegration_of(d, self.g))
+        self._add(f.cloneWithNewNoiseModel(
+            gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))))
+        walk = np.r_[[self.calib.acc_walk] * 3, [self.calib.gyro_walk] * 3] * np.sqrt(d.dt_s)
+        self._add(gtsam.BetweenFactorConstantBias(
+            B(i), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(walk)))
+        self.imu_edges.append((i, k))
+        self.n_factors += 1
+
+    def _add(self, f: gtsam.NonlinearFactor, stand_in_of: int | None = None) -> None:
+        self._new.append((f, stand_in_of))
+
+    def _new_nav(self, k: int, v: np.ndarray, b: gtsam.imuBias.ConstantBias) -> None:
+        self._init.insert(V(k), np.asarray(v, np.float64))
+        self._init.insert(B(k), b)
+        self._vel[k], self._bias[k] = np.asarray(v, np.float64), b
