@@ -63,7 +63,8 @@ def graph_json(graph: Any, kf_log: list[dict[str, Any]], mode: str, imu_weight: 
 
 def _ba_parts(lm_stats: list[LocalMapStats]) -> dict[str, Any]:
     """Percentiles of the local-BA parts (extract, solve, transfer, apply; ms)."""
-    ok = [s.ba.extra for s in lm_stats if not s.error and s.ba is not None and s.ba.extra]
+    ok = [s.ba.extra for s in lm_stats if not s.error and s.ba is not None and s.ba.extra
+          and not s.ba.skipped]
     keys = ("extract_ms", "solve_ms", "solve_cpu_ms", "transfer_ms", "apply_ms")
     return {"ba_process": any("transfer_ms" in e for e in ok),
             "ba_parts_ms": {k: percentiles(e[k] for e in ok if k in e) for k in keys}}
@@ -100,6 +101,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
 
     def on_lm(st: LocalMapStats) -> None:
         lm_stats.append(st)
+        if st.skipped:
+            return
         kf = mp.keyframes.get(st.kf_id)
         t_s = kf.t_ns * 1e-9 if kf is not None else 0.0
         tel.emit("latency", t_s, {"stage": "local_map_selection", "ms": st.selection_ms,
@@ -211,6 +214,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     atomic_write_text(out_dir / "trajectory.txt", tum_text(t_arr, T_w_b))
     T_raw = np.array(raw_poses) if raw_poses else np.zeros((0, 4, 4))
     atomic_write_text(out_dir / "trajectory_tracking.txt", tum_text(t_arr, T_raw))
+    ran = [s for s in lm_stats if not s.error and not s.skipped]
     summary: dict[str, Any] = {
         "sequence": seq.name, "mode": run.mode, "policy": run.policy, "edge": run.edge,
         "frames": int(player.n), "processed": processed, "tracked": tracked,
@@ -225,11 +229,12 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         "latency_ms": {k: percentiles(v) for k, v in lat.items()},
         "local_mapping": {
             "processed": len(lm_stats), "errors": mapper.errors,
-            "selection_ms": percentiles(s.selection_ms for s in lm_stats if not s.error),
-            "ba_ms": percentiles(s.ba_ms for s in lm_stats if not s.error),
+            "skipped_queued": mapper.n_skipped, "ba_aborted": mapper.n_aborted,
+            "selection_ms": percentiles(s.selection_ms for s in ran),
+            "ba_ms": percentiles(s.ba_ms for s in ran),
             **_ba_parts(lm_stats),
-            "mean_local": float(np.mean([len(s.local) for s in lm_stats])) if lm_stats else 0,
-            "mean_fixed": float(np.mean([len(s.fixed) for s in lm_stats])) if lm_stats else 0,
+            "mean_local": float(np.mean([len(s.local) for s in ran])) if ran else 0,
+            "mean_fixed": float(np.mean([len(s.fixed) for s in ran])) if ran else 0,
             "fixed_rules": sorted({s.fixed_rule for s in lm_stats if s.fixed_rule}),
             "error_messages": [s.error for s in lm_stats if s.error][:10]},
         "anchors": len(anchors),

@@ -4,11 +4,15 @@ ORB-SLAM3's LocalMapping thread does next to Tracking).
 
 The worker is `python -m slam.ba_worker FD` (a fresh interpreter: no fork of a threaded
 process, and unlike multiprocessing's spawn it never re-imports the caller's __main__),
-talking over a socketpair wrapped in `multiprocessing.connection.Connection`. The client sends a pickled (`BAProblem`, evict) and receives a pickled `BASolution` (or an
-error string). Preintegrations (GTSAM objects, ~8 kB pickled) are sent once per keyframe:
-the client mirrors the worker's cache (kf id → preintegration) and only ships new or changed
-ones, plus the ids to evict. Times: `send_ms` (pickle + write), `solve_ms` (worker wall),
-`rtt_ms` (send → reply decoded); transfer overhead = rtt − solve.
+talking over a socketpair wrapped in `multiprocessing.connection.Connection`. The client
+sends a pickled ("solve", seq, `BAProblem`, evict) and receives (seq, `BASolution` or an
+error string, solve ms). Preintegrations (GTSAM objects, ~8 kB pickled) are sent once per
+keyframe: the client mirrors the worker's cache (kf id → preintegration) and only ships new
+or changed ones, plus the ids to evict. `abort()` (from another thread) asks the worker to
+stop the BA in flight after its current LM iteration (ORB-SLAM's InterruptBA when a
+keyframe arrives); it carries the sequence number, so a late abort never hits the next
+problem. Times: `send_ms` (pickle + write), `solve_ms` (worker wall), `rtt_ms` (send →
+reply decoded); transfer overhead = rtt − solve.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import pickle
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
@@ -50,29 +55,44 @@ class Transfer:
 
 
 def _serve(conn: Any) -> None:
-    """Worker loop: solve problems until the pipe closes or None arrives."""
+    """Worker loop: messages ("solve", seq, problem, evict) | ("abort", seq) | None (quit)."""
     from slam.local_ba import solve_problem
 
     cache: dict[int, Any] = {}
-    while True:
+    quit_after = False
+    while not quit_after:
         try:
-            data = conn.recv_bytes()
+            msg = pickle.loads(conn.recv_bytes())
         except (EOFError, OSError):
             return
-        msg = pickle.loads(data)
         if msg is None:
             return
-        prob, evict = msg
+        if msg[0] != "solve":
+            continue                     # an abort for a problem already answered
+        _, seq, prob, evict = msg
         for k in evict:
             cache.pop(k, None)
         cache.update(prob.pims)
+        aborted = False
+
+        def should_stop(seq: int = seq) -> bool:
+            nonlocal aborted, quit_after
+            while not aborted and conn.poll(0):
+                m = pickle.loads(conn.recv_bytes())
+                if m is None:
+                    quit_after = True
+                    aborted = True
+                elif m[0] == "abort" and m[1] == seq:
+                    aborted = True
+            return aborted
+
         t0 = time.perf_counter()
         try:
             need = {k: cache[k] for k in _pim_ids(prob)}
-            sol: Any = solve_problem(replace(prob, pims=need))
+            sol: Any = solve_problem(replace(prob, pims=need), should_stop)
         except Exception as e:  # reported to the client, the worker keeps serving
             sol = f"{type(e).__name__}: {e}"
-        conn.send_bytes(pickle.dumps((sol, (time.perf_counter() - t0) * 1e3),
+        conn.send_bytes(pickle.dumps((seq, sol, (time.perf_counter() - t0) * 1e3),
                                      protocol=pickle.HIGHEST_PROTOCOL))
 
 
@@ -92,6 +112,9 @@ class BAWorker:
         self._conn: Any = None
         self._sent: dict[int, Any] = {}     # mirror of the worker's preintegration cache
         self.restarts = 0
+        self._seq = 0
+        self._inflight: int | None = None
+        self._send_lock = threading.Lock()
         self.start()
 
     def start(self) -> None:
@@ -125,9 +148,14 @@ class BAWorker:
             evict = [k for k in self._sent if k not in keep][: len(self._sent) + len(new)
                                                              - MAX_CACHED_PIMS // 2]
         t0 = time.perf_counter()
-        data = pickle.dumps((replace(prob, pims=new), evict), protocol=pickle.HIGHEST_PROTOCOL)
+        self._seq += 1
+        seq = self._seq
+        data = pickle.dumps(("solve", seq, replace(prob, pims=new, T_w_c0=None), evict),
+                            protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            self._conn.send_bytes(data)
+            with self._send_lock:
+                self._conn.send_bytes(data)
+                self._inflight = seq
             t1 = time.perf_counter()
             if not self._conn.poll(self.timeout_s):
                 raise TimeoutError(f"local BA worker: no reply in {self.timeout_s} s")
@@ -135,15 +163,33 @@ class BAWorker:
         except (OSError, EOFError, TimeoutError) as e:
             self._kill()
             raise RuntimeError(f"local BA worker failed: {type(e).__name__}: {e}") from e
+        finally:
+            self._inflight = None
         for k in evict:
             self._sent.pop(k, None)
         self._sent.update(new)
-        sol, solve_ms = pickle.loads(reply)
+        rseq, sol, solve_ms = pickle.loads(reply)
         t2 = time.perf_counter()
+        if rseq != seq:
+            self._kill()
+            raise RuntimeError(f"local BA worker: reply {rseq} to request {seq}")
         if isinstance(sol, str):
             raise RuntimeError(f"local BA worker: {sol}")
         return sol, Transfer((t1 - t0) * 1e3, (t2 - t0) * 1e3, solve_ms, len(data), len(reply),
                              len(new))
+
+    def abort(self) -> bool:
+        """Ask the worker to stop the BA in flight after its current LM iteration (safe to
+        call from another thread; no-op when idle). True if a request was sent."""
+        with self._send_lock:
+            seq = self._inflight
+            if seq is None or self._conn is None:
+                return False
+            try:
+                self._conn.send_bytes(pickle.dumps(("abort", seq)))
+            except (OSError, EOFError):
+                return False
+            return True
 
     def _kill(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
@@ -155,7 +201,7 @@ class BAWorker:
         """Stop the worker (graceful, then kill)."""
         if self._proc is None:
             return
-        with contextlib.suppress(OSError, EOFError):
+        with self._send_lock, contextlib.suppress(OSError, EOFError):
             self._conn.send_bytes(pickle.dumps(None))
         with contextlib.suppress(subprocess.TimeoutExpired):
             self._proc.wait(5)

@@ -24,6 +24,7 @@ GIL for a whole call, which would stall tracking in a thread):
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,6 +84,7 @@ class BAProblem:
     biases: np.ndarray | None = None        # (n,6) acc, gyro
     prev: np.ndarray | None = None          # (n,) int: index of the IMU predecessor, -1 none
     pims: dict[int, Any] = field(default_factory=dict)   # kf id → preintegration prev→kf
+    T_w_c0: np.ndarray | None = None        # (n,4,4) camera poses as read (moved-meanwhile check)
 
     @property
     def local_ids(self) -> list[int]:
@@ -110,6 +112,7 @@ class BASolution:
     lm_ms: float = 0.0            # LM iterations + outlier check
     cpu_ms: float = 0.0           # process CPU time of the solver
     skipped: str = ""
+    aborted: bool = False         # stopped early by should_stop (a newer keyframe waits)
 
 
 def build_problem(map_: Map, local_ids: list[int], fixed_ids: list[int], cam: StereoCamera,
@@ -153,7 +156,8 @@ def build_problem(map_: Map, local_ids: list[int], fixed_ids: list[int], cam: St
                          np.concatenate(ur), np.concatenate(lv),
                          (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline),
                          np.asarray(T_B_C, np.float64).copy(), float(scale_factor),
-                         int(max_iterations), map_.world_version, inertial)
+                         int(max_iterations), map_.world_version, inertial,
+                         T_w_c0=np.array([kf.T_w_c for kf in kfs]))
         if inertial:
             pos = {k: i for i, k in enumerate(ids)}
             prob.velocities = np.array([np.zeros(3) if kf.velocity_w is None else kf.velocity_w
@@ -167,8 +171,11 @@ def build_problem(map_: Map, local_ids: list[int], fixed_ids: list[int], cam: St
     return prob
 
 
-def solve_problem(prob: BAProblem) -> BASolution:
-    """Optimise a `BAProblem` with GTSAM LM (no map access; see module doc)."""
+def solve_problem(prob: BAProblem, should_stop: Callable[[], bool] | None = None
+                  ) -> BASolution:
+    """Optimise a `BAProblem` with GTSAM LM (no map access; see module doc). `should_stop`
+    is polled after every LM iteration: True ends the optimisation there (the values so far
+    are kept: LM only accepts steps that lower the error), as ORB-SLAM's abort flag."""
     c0 = time.process_time()
     t0 = time.perf_counter()
     fx, fy, cx, cy, b = prob.cam
@@ -226,6 +233,9 @@ def solve_problem(prob: BAProblem) -> BASolution:
             if prev - err <= 1e-4 * max(prev, 1e-12):
                 break
             prev = err
+            if should_stop is not None and should_stop():
+                sol.aborted = True
+                break
         result = opt.values()
         sol.iterations = int(opt.iterations())
         sol.final_error = float(graph.error(result))
@@ -288,7 +298,8 @@ def apply_solution(map_: Map, prob: BAProblem, sol: BASolution) -> int:
             return 0                         # map re-expressed meanwhile: result is stale
         for i, k in enumerate(prob.local_ids):
             kf = map_.keyframes.get(k)
-            if kf is None or not np.array_equal(kf.T_w_c, prob.poses[i] @ T_B_C):
+            if kf is None or (prob.T_w_c0 is not None
+                              and not np.array_equal(kf.T_w_c, prob.T_w_c0[i])):
                 continue                     # removed, or moved by someone else (edge)
             kf.T_w_c = sol.poses[i] @ T_B_C
             if sol.velocities is not None and sol.biases is not None:
@@ -313,21 +324,23 @@ def result_of(prob: BAProblem, sol: BASolution, n_removed: int) -> BAResult:
                     n_points=len(prob.point_ids), n_observations=len(prob.obs_kf),
                     n_imu_factors=sol.n_imu_factors, n_outliers_removed=n_removed,
                     iterations=sol.iterations, initial_error=sol.initial_error,
-                    final_error=sol.final_error, skipped=sol.skipped)
+                    final_error=sol.final_error, skipped=sol.skipped,
+                    extra={"aborted": sol.aborted})
 
 
 def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int],
                             cam: StereoCamera, T_B_C: np.ndarray, scale_factor: float = 1.2,
-                            inertial: bool = False, max_iterations: int = 10) -> BAResult:
+                            inertial: bool = False, max_iterations: int = 10,
+                            should_stop: Callable[[], bool] | None = None) -> BAResult:
     """Optimise local keyframe poses + their points with fixed keyframes held constant
-    (build, solve and apply in this thread)."""
+    (build, solve and apply in this thread; should_stop as in solve_problem)."""
     t0 = time.perf_counter()
     prob = build_problem(map_, local_ids, fixed_ids, cam, T_B_C, scale_factor, inertial,
                          max_iterations)
     if isinstance(prob, str):
         return BAResult(skipped=prob)
     t1 = time.perf_counter()
-    sol = solve_problem(prob)
+    sol = solve_problem(prob, should_stop)
     t2 = time.perf_counter()
     n = apply_solution(map_, prob, sol)
     t3 = time.perf_counter()

@@ -54,6 +54,7 @@ class LocalMapStats:
     unc: float | None = None
     ba: BAResult | None = None
     error: str = ""
+    skipped: str = ""          # selection + BA not run (e.g. "queued": newer keyframes wait)
 
 
 class LocalMapper:
@@ -64,7 +65,8 @@ class LocalMapper:
                  scale_factor: float = 1.2, ba_iterations: int = 10,
                  anchor_pool: Callable[[], Sequence[int]] | None = None,
                  on_done: Callable[[LocalMapStats], None] | None = None,
-                 imu_edges: bool | None = None, ba_process: bool = False) -> None:
+                 imu_edges: bool | None = None, ba_process: bool = False,
+                 interrupt: bool = True) -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -82,6 +84,13 @@ class LocalMapper:
         self.graph_lock = threading.RLock()
         self.ba_process = ba_process      # solve local BA in a worker process
         self._worker: BAWorker | None = None
+        # threaded mode, as ORB-SLAM3's LocalMapping: a new keyframe interrupts the running
+        # BA (after its current LM iteration), and selection + BA are skipped for a keyframe
+        # when newer ones already wait (their BA covers it)
+        self.interrupt = interrupt
+        self._abort = threading.Event()
+        self.n_aborted = 0
+        self.n_skipped = 0
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -99,6 +108,10 @@ class LocalMapper:
             self._safe_process(kf_id)
         else:
             self._q.put(kf_id)
+            if self.interrupt and self._busy.is_set():
+                self._abort.set()
+                if self._worker is not None:
+                    self._worker.abort()
 
     @property
     def queue_size(self) -> int:
@@ -169,6 +182,11 @@ class LocalMapper:
         st.culled_points = self._cull_points(kf_id)
         t1 = time.perf_counter()
         st.covis_ms = (t1 - t0) * 1e3
+        self._abort.clear()
+        if self.interrupt and self._thread is not None and not self._q.empty():
+            st.skipped = "queued"
+            self.n_skipped += 1
+            return st
         with self.graph_lock:
             anchors = [a for a in self.anchor_pool() if a in self.graph and a != kf_id]
             aset = set(anchors)
@@ -185,9 +203,13 @@ class LocalMapper:
         if self.ba_process:
             st.ba = self._ba_in_worker(st.local, st.fixed)
         else:
+            stop = self._abort.is_set if self.interrupt and self._thread is not None else None
             st.ba = local_bundle_adjustment(self.map, st.local, st.fixed, self.cam, self.T_B_C,
-                                            self.scale_factor, self.inertial, self.ba_iterations)
+                                            self.scale_factor, self.inertial, self.ba_iterations,
+                                            stop)
         st.ba_ms = (time.perf_counter() - t2) * 1e3
+        if st.ba.extra.get("aborted"):
+            self.n_aborted += 1
         return st
 
     def _ba_in_worker(self, local: list[int], fixed: list[int]) -> BAResult:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from test_slam_local_ba import CAM, _build
+from test_slam_local_ba import CAM, T_B_C_EUROC, _build
 
 from slam.ba_worker import BAWorker
 from slam.camera import se3_exp
@@ -42,9 +42,11 @@ def worker():
 @pytest.mark.parametrize("inertial", [False, True])
 def test_worker_result_is_bit_identical_to_inline(worker: BAWorker, inertial: bool) -> None:
     a, b = _perturbed(inertial=inertial), _perturbed(inertial=inertial)
-    res = local_bundle_adjustment(a, [2, 3, 4, 5], [0, 1], CAM, np.eye(4), inertial=inertial)
+    before = a.keyframes[3].T_w_c.copy()
+    res = local_bundle_adjustment(a, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC, inertial=inertial)
+    assert not np.array_equal(a.keyframes[3].T_w_c, before)         # local poses applied
     assert res.skipped == "" and (res.n_imu_factors == 4 if inertial else True)
-    prob = build_problem(b, [2, 3, 4, 5], [0, 1], CAM, np.eye(4), inertial=inertial)
+    prob = build_problem(b, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC, inertial=inertial)
     sol, tr = worker.solve(prob)
     assert tr.pims_sent == (5 if inertial else 0) and tr.rtt_ms >= tr.solve_ms > 0
     assert apply_solution(b, prob, sol) == res.n_outliers_removed
@@ -55,15 +57,15 @@ def test_worker_result_is_bit_identical_to_inline(worker: BAWorker, inertial: bo
     ids = np.arange(b._n)
     assert np.array_equal(a.points(ids), b.points(ids))
     if inertial:                      # same preintegrations again: nothing re-sent
-        _, tr2 = worker.solve(build_problem(b, [2, 3, 4, 5], [0, 1], CAM, np.eye(4),
+        _, tr2 = worker.solve(build_problem(b, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC,
                                             inertial=True))
         assert tr2.pims_sent == 0
 
 
 def test_worker_error_is_raised_and_worker_keeps_serving(worker: BAWorker) -> None:
     mp = _perturbed()
-    prob = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, np.eye(4))
-    bad = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, np.eye(4))
+    prob = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC)
+    bad = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC)
     bad.obs_pt = bad.obs_pt + 10**6                 # points out of range
     with pytest.raises(RuntimeError, match="local BA worker"):
         worker.solve(bad)
@@ -77,7 +79,7 @@ def test_dead_worker_is_restarted() -> None:
         w._proc.kill()
         w._proc.wait(5)
         mp = _perturbed()
-        sol, _ = w.solve(build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, np.eye(4)))
+        sol, _ = w.solve(build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC))
         assert w.restarts == 1 and sol.skipped == ""
     finally:
         w.close()
@@ -85,7 +87,7 @@ def test_dead_worker_is_restarted() -> None:
 
 def test_stale_or_moved_results_are_not_applied() -> None:
     mp = _perturbed()
-    prob = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, np.eye(4))
+    prob = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC)
     sol = solve_problem(prob)
     moved = se3_exp(np.array([0.1, 0, 0, 0, 0, 0])) @ mp.keyframes[3].T_w_c
     mp.keyframes[3].T_w_c = moved.copy()             # e.g. the edge's pose arrived meanwhile
@@ -94,7 +96,7 @@ def test_stale_or_moved_results_are_not_applied() -> None:
     assert np.array_equal(mp.keyframes[3].T_w_c, moved)
     assert not np.array_equal(mp.keyframes[2].T_w_c, before[2])
     mp2 = _perturbed()
-    prob2 = build_problem(mp2, [2, 3, 4, 5], [0, 1], CAM, np.eye(4))
+    prob2 = build_problem(mp2, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC)
     mp2.transform_world(np.eye(4))                   # new world frame: result is stale
     before2 = {k: mp2.keyframes[k].T_w_c.copy() for k in mp2.keyframes}
     assert apply_solution(mp2, prob2, solve_problem(prob2)) == 0

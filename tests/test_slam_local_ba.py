@@ -40,7 +40,12 @@ def _build(seed: int = 0, n_kf: int = 6, n_pts: int = 400):
     return mp, T_true, P[seen][np.argsort(pid_of[seen])]
 
 
-def test_local_ba_keeps_fixed_bit_identical_and_corrects_local() -> None:
+# a EuRoC-like camera → body transform (rotation about z, offset): BA variables are body poses
+T_B_C_EUROC = se3_exp(np.array([-0.02, -0.06, 0.01, 0.0, 0.0, np.pi / 2 - 0.02]))
+
+
+@pytest.mark.parametrize("T_B_C", [np.eye(4), T_B_C_EUROC], ids=["identity", "euroc"])
+def test_local_ba_keeps_fixed_bit_identical_and_corrects_local(T_B_C: np.ndarray) -> None:
     mp, T_true, P = _build()
     rng = np.random.default_rng(1)
     for k in (2, 3, 4, 5):                       # perturb the local keyframes
@@ -49,7 +54,7 @@ def test_local_ba_keeps_fixed_bit_identical_and_corrects_local() -> None:
     mp.set_points(ids, P + rng.normal(0, 0.05, P.shape))
     fixed_before = {k: mp.keyframes[k].T_w_c.copy() for k in (0, 1)}
     err_before = [pose_delta(mp.keyframes[k].T_w_c, T_true[k])[0] for k in (2, 3, 4, 5)]
-    res = local_bundle_adjustment(mp, [2, 3, 4, 5], [0, 1], CAM, np.eye(4), max_iterations=15)
+    res = local_bundle_adjustment(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C, max_iterations=15)
     assert res.skipped == "" and res.n_local == 4 and res.n_fixed == 2
     assert res.final_error < 0.1 * res.initial_error
     for k in (0, 1):
