@@ -16,6 +16,7 @@ COPY --from=install /opt/venv /opt/venv
 
 ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
-    ADAPTSLAM_SHARED=/shared ADAPTSLAM_CACHE=/cache ADAPTSLAM_RESULTS=/results
+    ADAPTSLAM_SHARED=/shared ADAPTSLAM_CACHE=/cache ADAPTSLAM_RESULTS=/results \
+    NUMBA_CACHE_DIR=/opt/numba-cache
 ENTRYPOINT ["/usr/local/bin/entrypoint.sh"]
 CMD ["adaptslam", "--help"]
