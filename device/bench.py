@@ -8,6 +8,8 @@ replayed into a fresh map per policy, policies in lock-step keyframe by keyframe
 policy sees identical keyframes and the same machine load.
 Sources: the V102/V101 render when present (first N frames), else the synthetic room.
 The 1-minute load average is reported: this 2-core machine is shared, so absolute times vary.
+`concurrent`: the device loop with local mapping beside tracking, local BA in the worker
+process vs in the tracking process's mapping thread (tracking-latency tails = GIL stalls).
 """
 
 from __future__ import annotations
@@ -70,6 +72,41 @@ def tracking_fps(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
             "orb_ms_p50": lat["orb"].get("p50"),
             "stereo_ms_p50": lat["stereo"].get("p50"), "track_ms_p50": lat["track"].get("p50"),
             "ate_rmse_m": s.get("ate", {}).get("rmse_m")}
+
+
+def concurrent_mapping(seq: Any, frames: int, cfg: Config) -> dict[str, Any]:
+    """The device loop with local mapping running beside tracking (as fast as possible):
+    GTSAM local BA in the worker process vs in the mapping thread of the tracking process
+    (where GTSAM holds the GIL). Tracking latency percentiles show the stalls; the BA parts
+    (problem extraction, worker solve, transfer overhead, write-back) come from the process
+    run."""
+    import tempfile
+    from pathlib import Path
+
+    from device.run import run_device
+
+    out: dict[str, Any] = {}
+    for name, process in (("process", True), ("thread", False)):
+        c = copy.deepcopy(cfg)
+        c.run.max_frames = frames
+        c.run.local_mapping_thread = True
+        c.run.local_ba_process = process
+        c0 = time.process_time()
+        with tempfile.TemporaryDirectory() as d:
+            s = run_device(c, Path(d), sequence=seq)
+        lm = s["local_mapping"]
+        out[name] = {"frames": s["processed"], "tracked": s["tracked"],
+                     "keyframes": s["keyframes"], "loop_fps": s["fps"],
+                     "tracking_fps": s["tracking_fps"], "wall_s": s["wall_s"],
+                     "main_process_cpu_s": time.process_time() - c0,
+                     "tracking_ms": s["latency_ms"]["tracking"],
+                     "selection_ms": lm["selection_ms"], "ba_ms": lm["ba_ms"],
+                     "ba_parts_ms": lm["ba_parts_ms"], "ba_aborted": lm["ba_aborted"],
+                     "skipped_queued": lm["skipped_queued"],
+                     "ate_rmse_m": s.get("ate", {}).get("rmse_m")}
+    p99 = [out[k]["tracking_ms"].get("p99") for k in ("thread", "process")]
+    out["tracking_p99_thread_over_process"] = p99[0] / p99[1] if all(p99) else None
+    return out
 
 
 def record_stream(seq: Any, cfg: Config, frames: int, start: int = 0
@@ -214,6 +251,8 @@ def run(args: Any) -> dict[str, Any]:
     render, rname = _sequence("V102")
     if rname != "synthetic":
         out["tracking"][rname] = tracking_fps(render, 100 if quick else 300, cfg)
+    if rname != "synthetic":
+        out["concurrent"] = {rname: concurrent_mapping(render, 150 if quick else 500, cfg)}
     out["pose_only"] = pose_only_cost(5 if quick else 20)
     src, sname = (render, rname) if rname != "synthetic" else _sequence("V101")
     frames, start = (80, 480) if quick else (400, 400)      # a moving part of V102/V101
@@ -251,6 +290,15 @@ def _print(out: dict[str, Any]) -> None:
               f" per CPU core (p50 {t['tracking_ms']['p50']:.1f}"
               f" ms; orb {t['orb_ms_p50']:.1f}, stereo {t['stereo_ms_p50']:.1f}, track "
               f"{t['track_ms_p50']:.1f}), loop {t['loop_fps']:.1f} fps")
+    for name, cc in out.get("concurrent", {}).items():
+        for mode in ("process", "thread"):
+            c = cc[mode]
+            parts = c["ba_parts_ms"]
+            print(f"concurrent mapping ({name}, local BA in {mode}): loop {c['loop_fps']:.1f} "
+                  f"fps, tracking p50 {c['tracking_ms'].get('p50', 0):.1f} / p99 "
+                  f"{c['tracking_ms'].get('p99', 0):.1f} ms, {c['keyframes']} keyframes, "
+                  f"BA {c['ba_ms'].get('mean', 0):.0f} ms (transfer "
+                  f"{parts['transfer_ms'].get('mean', 0):.1f} ms)")
     p = out["pose_only"]
     print(f"pose-only: numpy GN {p['numpy_gn_ms']:.2f} ms, GTSAM LM {p['gtsam_lm_ms']:.2f} ms")
     s = out["stream"]
