@@ -96,6 +96,7 @@ class RunConfig:
     seed: int = 0
     local_mapping_thread: bool = True   # local mapping in its own thread (False: inline)
     local_ba_process: bool = True       # with the thread: GTSAM local BA in a worker process
+    frontend_cache: bool = False        # memoise ORB + stereo per frame on disk (sweeps)
     ba_iterations: int = 10              # LM iterations of one local BA
     imu_max_gap_s: float = 0.05          # longer IMU gaps drop the IMU link (counted)
     vi_init_s: float = 1.0               # visual-only this long, then VI initialisation

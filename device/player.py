@@ -24,7 +24,8 @@ class Player:
     """Plays `seq` (sequences.Sequence) with `rect` (StereoRectification)."""
 
     def __init__(self, seq: Any, rect: Any, max_frames: int | None = None,
-                 realtime: bool = False, time_scale: float = 1.0, prefetch: int = 4) -> None:
+                 realtime: bool = False, time_scale: float = 1.0, prefetch: int = 4,
+                 skip_images: Any = None) -> None:
         n = len(seq.cam_t_ns)
         self.n = n if max_frames is None else min(n, max_frames)
         self.seq, self.rect = seq, rect
@@ -35,6 +36,7 @@ class Player:
         self._q: queue.Queue[Any] = queue.Queue(maxsize=prefetch)
         self._skip_to = 0
         self._stop = threading.Event()
+        self.skip_images = skip_images     # index -> True: yield (None, None), load nothing
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         try:
@@ -47,13 +49,18 @@ class Player:
             return None
         return self.rect.remap(left, right)
 
+    def load_now(self, i: int) -> tuple[Any, Any]:
+        """Load frame i in the caller's thread ((None, None) if it is bad)."""
+        return self._load(i) or (None, None)
+
     def _producer(self) -> None:
         i = 0
         while i < self.n and not self._stop.is_set():
             i = max(i, self._skip_to)
             if i >= self.n:
                 break
-            imgs = self._load(i)
+            cached = self.skip_images is not None and self.skip_images(i)
+            imgs = (None, None) if cached else self._load(i)
             if imgs is not None:
                 self._q.put((i, imgs))
             i += 1

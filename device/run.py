@@ -70,6 +70,23 @@ def _ba_parts(lm_stats: list[LocalMapStats]) -> dict[str, Any]:
             "ba_parts_ms": {k: percentiles(e[k] for e in ok if k in e) for k in keys}}
 
 
+def frontend_cache_for(seq: Any, cam: Any, ex: Any, tracker: Any) -> Any:
+    """device.frontend_cache.FrontEndCache keyed on everything the front end depends on."""
+    from adaptslam.paths import cache_root
+    from device.frontend_cache import FrontEndCache, frontend_key
+
+    def stamp(p: Path) -> list[float]:
+        st = p.stat()
+        return [st.st_size, st.st_mtime]
+
+    camera = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "b": cam.baseline,
+              "files": [stamp(seq.left_files[0]), stamp(seq.right_files[-1])],
+              "meta": json.dumps(seq.meta, sort_keys=True, default=str)}
+    orb = {"n": ex.n_features, "scale": ex.scale_factor, "levels": ex.n_levels}
+    key = frontend_key(seq.root, len(seq), orb, camera, tracker.cfg.subpixel_stereo)
+    return FrontEndCache(cache_root(), key)
+
+
 def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                telemetry: Any | None = None, *, sequence: Any | None = None,
                record_graph: Path | None = None) -> dict[str, Any]:
@@ -128,7 +145,9 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         T_w_b0 = np.eye(4)
         T_w_b0[:3, :3] = init.R_w_b
         T_w_c0 = T_w_b0 @ T_B_C
-    player = Player(seq, rect, run.max_frames, run.realtime, cfg.link.time_scale)
+    fcache = frontend_cache_for(seq, cam, ex, tracker) if run.frontend_cache else None
+    player = Player(seq, rect, run.max_frames, run.realtime, cfg.link.time_scale,
+                    skip_images=fcache.has if fcache is not None else None)
     tel.emit("run", 0.0, {"event": "start", "config": cfg.to_dict(), "sequence": seq.name,
                           "policy": run.policy, "mode": run.mode, "trace": cfg.link.up_trace,
                           "scale": cfg.link.time_scale})
@@ -150,9 +169,21 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         R_prior = None
         if imu is not None and last_t_ns is not None and tracker.state == TrackState.OK:
             R_prior = imu.rotation_prior(last_t_ns, t_ns)
+        front = None
+        if fcache is not None and left is None:
+            hit = fcache.get(i)
+            if hit is None:                      # unreadable cache file: load and recompute
+                left, right = player.load_now(i)
+            else:
+                front = (hit.features, hit.stereo)
+        if left is None and front is None:      # a bad frame (counted by the player)
+            processed -= 1
+            continue
         res = tracker.track(i, t_ns, left, right, T_w_c_init=T_w_c0, R_cur_last=R_prior,
                             local_mapping_idle=mapper.idle,
-                            local_mapping_queue=mapper.queue_size)
+                            local_mapping_queue=mapper.queue_size, front=front)
+        if fcache is not None and front is None:
+            fcache.put(i, *tracker.last_front)
         events[res.event] = events.get(res.event, 0) + 1
         for k, v in res.timings_ms.items():
             lat[{"orb_ms": "orb", "stereo_ms": "stereo", "track_ms": "track",
@@ -239,6 +270,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             "error_messages": [s.error for s in lm_stats if s.error][:10]},
         "anchors": len(anchors),
     }
+    if fcache is not None:       # ORB/stereo timings of this run are the cache's
+        summary["frontend_cache"] = fcache.stats()
     if imu is not None:
         summary["imu"] = {"gaps": imu.gaps, "prior_gaps": imu.prior_gaps,
                           "gap_messages": imu.gap_messages[:10], "vi_init_s": vi_init_t,

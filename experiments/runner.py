@@ -84,6 +84,10 @@ def spec_overrides(spec: RunSpec) -> list[str]:
           f"run.policy={spec.local_policy}", f"run.edge={edge}", f"run.seed={spec.seed}",
           f"selection.seed={spec.seed}", f"upload.policy={spec.upload_policy}",
           f"link.share={spec.share}"]
+    if spec.edge != "compose":
+        # the ORB + stereo front end is a pure function of the images: computed once per
+        # sequence and read back by every other run (device/frontend_cache.py)
+        ov.append("run.frontend_cache=true")
     if spec.max_frames is not None:
         ov.append(f"run.max_frames={spec.max_frames}")
     if spec.time_scale != 1.0:

@@ -30,7 +30,7 @@ from slam.features import (
 from slam.keyframe_decision import KeyframeDecisionInput, need_new_keyframe
 from slam.map import KeyFrame, Map
 from slam.pose_opt import optimize_pose
-from slam.stereo import match_stereo
+from slam.stereo import StereoMatches, match_stereo
 
 
 class TrackState(StrEnum):
@@ -120,16 +120,25 @@ class Tracker:
     # ----------------------------------------------------------------- public
     def track(self, frame_id: int, t_ns: int, left: np.ndarray, right: np.ndarray,
               T_w_c_init: np.ndarray | None = None, R_cur_last: np.ndarray | None = None,
-              local_mapping_idle: bool = True, local_mapping_queue: int = 0) -> TrackResult:
+              local_mapping_idle: bool = True, local_mapping_queue: int = 0,
+              front: tuple[Features, StereoMatches] | None = None) -> TrackResult:
         """Track one rectified stereo frame. `T_w_c_init`: pose for (re)initialisation;
-        `R_cur_last`: optional rotation prior c_cur ← c_last (e.g. from the gyroscope)."""
+        `R_cur_last`: optional rotation prior c_cur ← c_last (e.g. from the gyroscope);
+        `front`: this frame's (left features, stereo matches) computed earlier by the same
+        extractor and matcher (device.frontend_cache); the images are then not used.
+        The front end used is left in `self.last_front`."""
         tm: dict[str, float] = {}
         c0 = time.process_time()
         t0 = time.perf_counter()
-        fl, fr = self.ex.extract_pair(left, right)
-        t1 = time.perf_counter()
-        sm = match_stereo(fl, fr, self.cam, self.ex.scales, left, right,
-                          subpixel=self.cfg.subpixel_stereo)
+        if front is None:
+            fl, fr = self.ex.extract_pair(left, right)
+            t1 = time.perf_counter()
+            sm = match_stereo(fl, fr, self.cam, self.ex.scales, left, right,
+                              subpixel=self.cfg.subpixel_stereo)
+        else:
+            fl, sm = front
+            t1 = time.perf_counter()
+        self.last_front = (fl, sm)
         t2 = time.perf_counter()
         tm["orb_ms"] = (t1 - t0) * 1e3
         tm["stereo_ms"] = (t2 - t1) * 1e3
