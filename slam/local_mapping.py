@@ -2,7 +2,10 @@
 selection by the configured policy (K_loc, K_fixed) and local BA — in its own thread, the
 GTSAM solve optionally in a worker process (`ba_process`: slam.ba_worker; GTSAM holds the GIL
 for a whole call, a thread would stall tracking). Inline (no thread, in-process BA) is the
-deterministic mode for tests.
+deterministic mode for tests. Threaded, as ORB-SLAM3's LocalMapping: a keyframe submitted
+while a BA runs interrupts it after the current LM iteration (`n_aborted`), and a keyframe
+whose successors already wait gets covisibility + culling only, no selection/BA
+(`n_skipped`, `LocalMapStats.skipped == "queued"`).
 
 Latencies are measured separately: `selection_ms` (policy.select_local) and `ba_ms` (problem
 extraction + GTSAM graph + LM + write-back, including the transfer to/from the worker, which
