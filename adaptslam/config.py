@@ -100,6 +100,9 @@ class RunConfig:
     ba_iterations: int = 10              # LM iterations of one local BA
     imu_max_gap_s: float = 0.05          # longer IMU gaps drop the IMU link (counted)
     vi_init_s: float = 1.0               # visual-only this long, then VI initialisation
+    # × the calibration yaml's IMU noise densities (gyro, acc; not the random walks) in the
+    # preintegration: 1 = the yaml as is (datasheet values, optimistic on a vibrating MAV)
+    imu_noise_scale: float = 1.0
 
 
 @dataclass
@@ -169,6 +172,7 @@ def _check_ranges(cfg: Config) -> None:
         (run.max_frames is None or run.max_frames >= 1, "run.max_frames must be ≥ 1"),
         (run.ba_iterations >= 1, "run.ba_iterations must be ≥ 1"),
         (run.imu_max_gap_s > 0, "run.imu_max_gap_s must be > 0"),
+        (run.imu_noise_scale > 0, "run.imu_noise_scale must be > 0"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -139,7 +139,9 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     if inertial:
         n = seq.calib.imu
         imu = ImuFrontend(seq.imu_t_ns, seq.imu_gyro, seq.imu_acc,
-                          ImuNoiseParams(n.gyro_noise, n.acc_noise, n.gyro_walk, n.acc_walk),
+                          ImuNoiseParams(n.gyro_noise * run.imu_noise_scale,
+                                         n.acc_noise * run.imu_noise_scale, n.gyro_walk,
+                                         n.acc_walk),
                           T_B_C, run.imu_max_gap_s)
         init = imu.initialise(int(seq.cam_t_ns[0]))
         T_w_b0 = np.eye(4)
@@ -275,7 +277,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     if imu is not None:
         summary["imu"] = {"gaps": imu.gaps, "prior_gaps": imu.prior_gaps,
                           "gap_messages": imu.gap_messages[:10], "vi_init_s": vi_init_t,
-                          "stationary_init": bool(imu.init.stationary) if imu.init else None}
+                          "stationary_init": bool(imu.init.stationary) if imu.init else None,
+                          "noise_scale": run.imu_noise_scale}
     gt = seq.groundtruth
     if gt is not None and len(t_arr) >= 3:
         summary["ate"] = ate_se3(np.asarray(gt.t_ns), np.asarray(gt.p), t_arr, T_w_b[:, :3, 3])
