@@ -7,10 +7,13 @@ Statistic of a claim over the cells it averages (sequence × mode, or traces, ..
   ratio      mean(latency A) / mean(latency B) (Table I).
 95% CI: percentile bootstrap (2000 resamples, fixed seed) resampling the trials of every
 group independently. Verdict rule (stated in the report):
-  reproduced        our mean has the paper's sign (for ratios: same side of 1) AND our 95% CI
-                    overlaps the paper's value ±50% (relative: [0.5 p, 1.5 p]);
-  direction only    same sign, the CI misses the paper's value ±50% but excludes the null
-                    (0; 1 for ratios): a significant effect in the paper's direction;
+  reproduced        our mean has the paper's sign (for ratios: same side of 1), our 95% CI
+                    excludes the null (0; 1 for ratios) AND overlaps the paper's value ±50%
+                    (relative: [0.5 p, 1.5 p]);
+  inconclusive      same sign and the CI overlaps the band, but it also contains the null:
+                    our trials cannot tell the effect from noise;
+  direction only    same sign, the CI misses the paper's value ±50% but excludes the null:
+                    a significant effect in the paper's direction, of another size;
   not reproduced    opposite sign (or zero), or a CI that misses the band and contains the
                     null;
   insufficient data fewer than 2 trials in a group, or a cell missing.
@@ -27,14 +30,17 @@ import numpy as np
 BOOTSTRAP = 2000
 TOLERANCE = 0.5                     # relative band around the paper's value
 MIN_TRIALS = 2
-Verdict = Literal["reproduced", "direction only", "not reproduced", "insufficient data"]
+Verdict = Literal["reproduced", "inconclusive", "direction only", "not reproduced",
+                  "insufficient data"]
 VERDICT_RULE = (
     "**reproduced** if our mean has the paper's sign (ratios: the same side of 1) and our 95% "
-    "bootstrap CI overlaps the paper's value ±50% (relative); **direction only** if the sign "
-    "matches, the CI misses that band but excludes the null (0, or 1 for ratios); **not "
-    "reproduced** if the sign is opposite or the CI misses the band and contains the null; "
-    "**insufficient data** with fewer than 2 trials in a group or missing cells. The band is "
-    "lenient: with few trials a CI that overlaps it can still be noise — read N and the CI.")
+    "bootstrap CI excludes the null (0, or 1 for ratios) and overlaps the paper's value ±50% "
+    "(relative); **inconclusive** if the sign matches and the CI overlaps that band but also "
+    "contains the null (noise cannot be ruled out); **direction only** if the sign matches, "
+    "the CI misses the band but excludes the null; **not reproduced** if the sign is opposite "
+    "or the CI misses the band and contains the null; **insufficient data** with fewer than 2 "
+    "trials in a group or missing cells. With few trials the bootstrap CI is itself rough: "
+    "read N and the CI.")
 
 
 @dataclass(frozen=True)
@@ -108,9 +114,9 @@ def verdict(kind: str, paper: float, est: Estimate | None) -> Verdict:
     if ours == 0 or ours != theirs:
         return "not reproduced"
     band = sorted((ref + (paper - ref) * (1 - TOLERANCE), ref + (paper - ref) * (1 + TOLERANCE)))
-    if np.isfinite(est.lo) and est.lo <= band[1] and est.hi >= band[0]:
-        return "reproduced"
     significant = est.lo > ref if theirs > 0 else est.hi < ref
+    if np.isfinite(est.lo) and est.lo <= band[1] and est.hi >= band[0]:
+        return "reproduced" if significant else "inconclusive"
     return "direction only" if significant else "not reproduced"
 
 

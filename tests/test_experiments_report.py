@@ -87,6 +87,12 @@ def test_verdict_edges() -> None:
     assert cl.estimate("reduction", []) is None
 
 
+def test_overlapping_the_band_is_not_enough_without_significance() -> None:
+    # the CI reaches the paper's 70 % but also 0: not evidence for the claim
+    assert cl.verdict("reduction", 0.7, cl.Estimate(0.13, -2.9, 0.54, 2, 3)) == "inconclusive"
+    assert cl.verdict("reduction", 0.7, cl.Estimate(0.5, 0.1, 0.8, 2, 3)) == "reproduced"
+
+
 def test_direction_needs_a_significant_effect() -> None:
     assert cl.verdict("ratio", 3.4, cl.Estimate(1.09, 0.82, 1.42, 1, 2)) == "not reproduced"
     assert cl.verdict("ratio", 3.4, cl.Estimate(1.2, 1.1, 1.3, 1, 5)) == "direction only"
