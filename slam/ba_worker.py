@@ -58,6 +58,7 @@ def _serve(conn: Any) -> None:
     """Worker loop: messages ("solve", seq, problem, evict) | ("abort", seq) | None (quit)."""
     from slam.local_ba import solve_problem
 
+    conn.send_bytes(pickle.dumps(("ready",)))        # imports done: the client may go on
     cache: dict[int, Any] = {}
     quit_after = False
     while not quit_after:
@@ -118,7 +119,7 @@ class BAWorker:
         self.start()
 
     def start(self) -> None:
-        """(Re)start the worker process."""
+        """(Re)start the worker process; returns once it is ready to solve."""
         a, b = socket.socketpair()
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parent.parent)
@@ -129,6 +130,15 @@ class BAWorker:
         b.close()
         self._conn = Connection(a.detach())
         self._sent = {}
+        # wait until the worker imported GTSAM (~0.5-1 s), so the first keyframes of a run
+        # do not queue behind the interpreter start-up
+        ok = False
+        with contextlib.suppress(OSError, EOFError):
+            ok = (self._conn.poll(self.timeout_s)
+                  and pickle.loads(self._conn.recv_bytes()) == ("ready",))
+        if not ok:
+            self._kill()
+            raise RuntimeError("local BA worker did not start")
 
     @property
     def alive(self) -> bool:
