@@ -263,6 +263,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         "local_mapping": {
             "processed": len(lm_stats), "errors": mapper.errors,
             "skipped_queued": mapper.n_skipped, "ba_aborted": mapper.n_aborted,
+            "ba_rejected": mapper.n_rejected,
             "selection_ms": percentiles(s.selection_ms for s in ran),
             "ba_ms": percentiles(s.ba_ms for s in ran),
             **_ba_parts(lm_stats),

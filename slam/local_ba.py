@@ -17,7 +17,8 @@ GIL for a whole call, which would stall tracking in a thread):
    with χ² above the threshold after optimisation are reported as outliers.
 3. `apply_solution` writes back under the lock: local keyframe poses (unless moved by someone
    else meanwhile), points still valid, outlier observations removed. Nothing is applied if
-   the map changed world frame (`Map.world_version`) since the problem was built.
+   the map changed world frame (`Map.world_version`) since the problem was built, or if a
+   local keyframe moved more than MAX_MOVE_M (a diverged solve; `BASolution.rejected`).
 `local_bundle_adjustment` = the three steps inline.
 """
 
@@ -113,12 +114,19 @@ class BASolution:
     cpu_ms: float = 0.0           # process CPU time of the solver
     skipped: str = ""
     aborted: bool = False         # stopped early by should_stop (a newer keyframe waits)
+    rejected: str = ""            # set by apply_solution when not applied (why)
+
+
+MIN_KF_OBSERVATIONS = 20     # a local keyframe seeing fewer map points is held fixed
+MAX_MOVE_M = 0.5             # a BA moving a local keyframe further is rejected (not applied)
 
 
 def build_problem(map_: Map, local_ids: list[int], fixed_ids: list[int], cam: StereoCamera,
                   T_B_C: np.ndarray, scale_factor: float = 1.2, inertial: bool = False,
                   max_iterations: int = 10) -> BAProblem | str:
-    """Copy the local BA problem out of the map (under its lock); a str = why skipped."""
+    """Copy the local BA problem out of the map (under its lock); a str = why skipped.
+    Local keyframes observing < MIN_KF_OBSERVATIONS map points are held fixed (a nearly
+    unconstrained pose would drift)."""
     local_ids = [k for k in dict.fromkeys(local_ids) if k in map_.keyframes]
     fixed_ids = [k for k in dict.fromkeys(fixed_ids) if k in map_.keyframes and k not in local_ids]
     if not local_ids:
@@ -128,6 +136,11 @@ def build_problem(map_: Map, local_ids: list[int], fixed_ids: list[int], cam: St
         pids = map_.local_point_ids(local_ids)
         if len(pids) == 0:
             return "no map points"
+        weak = [k for k in local_ids if int(map_.is_valid(map_.keyframes[k].point_ids).sum())
+                < MIN_KF_OBSERVATIONS]
+        if weak and len(weak) < len(local_ids):
+            local_ids = [k for k in local_ids if k not in weak]
+            fixed_ids = fixed_ids + weak
         if not fixed_ids:
             # gauge: hold the oldest local keyframe (ORB-SLAM fixes the map's first keyframe)
             oldest = min(local_ids)
@@ -293,9 +306,14 @@ def apply_solution(map_: Map, prob: BAProblem, sol: BASolution) -> int:
     if sol.skipped:
         return 0
     T_B_C = prob.T_B_C
+    move = np.linalg.norm(sol.poses[:, :3, 3] - prob.poses[: prob.n_local, :3, 3], axis=1)
+    if len(move) and float(move.max()) > MAX_MOVE_M:
+        sol.rejected = f"keyframe moved {move.max():.2f} m > {MAX_MOVE_M} m"
+        return 0
     with map_.lock:
         if map_.world_version != prob.world_version:
-            return 0                         # map re-expressed meanwhile: result is stale
+            sol.rejected = "stale: map re-expressed in a new world frame"
+            return 0
         for i, k in enumerate(prob.local_ids):
             kf = map_.keyframes.get(k)
             if kf is None or (prob.T_w_c0 is not None
@@ -325,7 +343,7 @@ def result_of(prob: BAProblem, sol: BASolution, n_removed: int) -> BAResult:
                     n_imu_factors=sol.n_imu_factors, n_outliers_removed=n_removed,
                     iterations=sol.iterations, initial_error=sol.initial_error,
                     final_error=sol.final_error, skipped=sol.skipped,
-                    extra={"aborted": sol.aborted})
+                    extra={"aborted": sol.aborted, "rejected": sol.rejected})
 
 
 def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int],

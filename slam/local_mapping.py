@@ -94,6 +94,7 @@ class LocalMapper:
         self._abort = threading.Event()
         self.n_aborted = 0
         self.n_skipped = 0
+        self.n_rejected = 0               # solved BAs not applied (stale / diverged)
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -213,6 +214,9 @@ class LocalMapper:
         st.ba_ms = (time.perf_counter() - t2) * 1e3
         if st.ba.extra.get("aborted"):
             self.n_aborted += 1
+        if st.ba.extra.get("rejected"):
+            self.n_rejected += 1
+            log.warning("local BA on keyframe %s not applied: %s", kf_id, st.ba.extra["rejected"])
         return st
 
     def _ba_in_worker(self, local: list[int], fixed: list[int]) -> BAResult:

@@ -107,6 +107,7 @@ class Tracker:
         self.last: Frame | None = None
         self.velocity: np.ndarray | None = None       # T_c_w(cur) · T_w_c(last)
         self.last_kf: KeyFrame | None = None
+        self._last_ref: tuple[int, np.ndarray] | None = None   # (ref kf, T_c_ref) of last
         self.ref_kf_id: int | None = None
         self.next_kf_id = 0
         self.frames_since_kf = 0
@@ -174,6 +175,7 @@ class Tracker:
         self.state = TrackState.OK
         self.velocity = None
         self.last = frame
+        self._remember_last_ref(frame)
         self.lost_frames = 0
         res.event = event
         res.T_w_c = T_w_c
@@ -183,6 +185,7 @@ class Tracker:
     def _track_frame(self, frame: Frame, R_cur_last: np.ndarray | None, res: TrackResult,
                      lm_idle: bool, lm_queue: int, T_w_c_fallback: np.ndarray | None) -> None:
         assert self.last is not None and self.last.T_c_w is not None
+        self._refresh_last()
         dt = max((frame.t_ns - self.last.t_ns) * 1e-9, 1e-3)
         vel = np.eye(4) if self.velocity is None or self.state == TrackState.LOST \
             else self.velocity.copy()
@@ -261,6 +264,23 @@ class Tracker:
         res.n_inliers = n_inl
         if self._need_keyframe(frame, n_inl, lm_idle, lm_queue):
             res.keyframe = self._make_keyframe(frame)
+        self._remember_last_ref(frame)
+
+    def _remember_last_ref(self, frame: Frame) -> None:
+        """Keep the last frame's pose relative to its reference keyframe."""
+        ref = self.map.keyframes.get(self.ref_kf_id) if self.ref_kf_id is not None else None
+        if ref is not None and frame.T_c_w is not None:
+            self._last_ref = (ref.id, frame.T_c_w @ ref.T_w_c)
+
+    def _refresh_last(self) -> None:
+        """The last frame's pose from its reference keyframe's current pose (ORB-SLAM's
+        UpdateLastFrame): local BA may have moved the map since that frame was tracked, and
+        the motion-model prediction and the jump checks must use the map as it is now."""
+        if self._last_ref is None or self.last is None:
+            return
+        ref = self.map.keyframes.get(self._last_ref[0])
+        if ref is not None:
+            self.last.T_c_w = self._last_ref[1] @ se3_inv(ref.T_w_c)
 
     def _local_keyframes(self) -> list[int]:
         """Keyframes observing the last frame's points (most shared first) + the newest ones."""

@@ -101,3 +101,21 @@ def test_stale_or_moved_results_are_not_applied() -> None:
     before2 = {k: mp2.keyframes[k].T_w_c.copy() for k in mp2.keyframes}
     assert apply_solution(mp2, prob2, solve_problem(prob2)) == 0
     assert all(np.array_equal(mp2.keyframes[k].T_w_c, before2[k]) for k in before2)
+
+
+def test_weak_keyframe_is_held_fixed_and_diverged_solution_rejected() -> None:
+    mp = _perturbed()
+    kf = mp.keyframes[5]
+    kf.point_ids[np.flatnonzero(kf.point_ids >= 0)[10:]] = -1      # sees only 10 points
+    before = kf.T_w_c.copy()
+    prob = build_problem(mp, [2, 3, 4, 5], [0, 1], CAM, T_B_C_EUROC)
+    assert prob.local_ids == [2, 3, 4] and 5 in prob.fixed_ids
+    sol = solve_problem(prob)
+    bad = solve_problem(prob)
+    bad.poses = bad.poses.copy()
+    bad.poses[0, :3, 3] += 0.8                                      # a diverged solve
+    pts = mp.points(prob.point_ids)
+    assert apply_solution(mp, prob, bad) == 0 and "moved" in bad.rejected
+    assert np.array_equal(mp.points(prob.point_ids), pts)           # nothing applied
+    apply_solution(mp, prob, sol)
+    assert sol.rejected == "" and np.array_equal(kf.T_w_c, before)
