@@ -194,9 +194,13 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         if res.T_w_c is not None:
             tracked += 1
             last_t_ns = t_ns
-            ref = tracker.ref_kf_id if tracker.ref_kf_id is not None else 0
-            T_w_ref = mp.keyframes[ref].T_w_c
-            rel_poses.append((t_ns, ref, se3_inv(T_w_ref) @ res.T_w_c))
+            if res.ref_kf_id is not None and res.T_ref_c is not None:
+                # relative to the reference pose the frame was tracked against (a concurrent
+                # local BA may have moved the keyframe since)
+                rel_poses.append((t_ns, res.ref_kf_id, res.T_ref_c))
+            else:
+                ref = tracker.ref_kf_id if tracker.ref_kf_id is not None else 0
+                rel_poses.append((t_ns, ref, se3_inv(mp.keyframes[ref].T_w_c) @ res.T_w_c))
             raw_poses.append(res.T_w_c @ T_C_B)
             tel.emit("pose", seq_t, {"frame": i, "t_s": t_ns * 1e-9, "tracked": True,
                                      "T_w_b": (res.T_w_c @ T_C_B).ravel()})

@@ -91,6 +91,8 @@ class TrackResult:
     n_inliers: int = 0
     keyframe: KeyFrame | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    ref_kf_id: int | None = None          # reference keyframe, and the pose relative to it
+    T_ref_c: np.ndarray | None = None     # (ref ← camera) in the map state tracked against
 
 
 class Tracker:
@@ -108,6 +110,7 @@ class Tracker:
         self.velocity: np.ndarray | None = None       # T_c_w(cur) · T_w_c(last)
         self.last_kf: KeyFrame | None = None
         self._last_ref: tuple[int, np.ndarray] | None = None   # (ref kf, T_c_ref) of last
+        self._snap: dict[int, np.ndarray] = {}    # keyframe poses the current frame sees
         self.ref_kf_id: int | None = None
         self.next_kf_id = 0
         self.frames_since_kf = 0
@@ -175,7 +178,8 @@ class Tracker:
         self.state = TrackState.OK
         self.velocity = None
         self.last = frame
-        self._remember_last_ref(frame)
+        self._snap = {}
+        self._remember_last_ref(frame, res)
         self.lost_frames = 0
         res.event = event
         res.T_w_c = T_w_c
@@ -185,18 +189,22 @@ class Tracker:
     def _track_frame(self, frame: Frame, R_cur_last: np.ndarray | None, res: TrackResult,
                      lm_idle: bool, lm_queue: int, T_w_c_fallback: np.ndarray | None) -> None:
         assert self.last is not None and self.last.T_c_w is not None
-        self._refresh_last()
+        with self.map.lock:
+            # one consistent map state for this frame (a concurrent local BA writes poses
+            # and points under the lock; poses are replaced, never modified in place)
+            self._snap = {k: kf.T_w_c for k, kf in self.map.keyframes.items()}
+            self._refresh_last()
+            local_kfs = self._local_keyframes()
+            pids = self.map.local_point_ids(local_kfs)
+            P_w = self.map.points(pids)
+            desc = self.map.descriptors(pids)
+            maxd = self.map.max_distance(pids)
         dt = max((frame.t_ns - self.last.t_ns) * 1e-9, 1e-3)
         vel = np.eye(4) if self.velocity is None or self.state == TrackState.LOST \
             else self.velocity.copy()
         if R_cur_last is not None:
             vel[:3, :3] = R_cur_last
         T_pred = vel @ self.last.T_c_w
-        local_kfs = self._local_keyframes()
-        pids = self.map.local_point_ids(local_kfs)
-        P_w = self.map.points(pids)
-        desc = self.map.descriptors(pids)
-        maxd = self.map.max_distance(pids)
         result = None
         event = "tracked"
         if self.state == TrackState.OK or self.lost_frames < 5:
@@ -264,13 +272,22 @@ class Tracker:
         res.n_inliers = n_inl
         if self._need_keyframe(frame, n_inl, lm_idle, lm_queue):
             res.keyframe = self._make_keyframe(frame)
-        self._remember_last_ref(frame)
+        self._remember_last_ref(frame, res)
 
-    def _remember_last_ref(self, frame: Frame) -> None:
-        """Keep the last frame's pose relative to its reference keyframe."""
-        ref = self.map.keyframes.get(self.ref_kf_id) if self.ref_kf_id is not None else None
-        if ref is not None and frame.T_c_w is not None:
-            self._last_ref = (ref.id, frame.T_c_w @ ref.T_w_c)
+    def _remember_last_ref(self, frame: Frame, res: TrackResult | None = None) -> None:
+        """Keep the frame's pose relative to its reference keyframe, whose pose is taken
+        from the map state the frame was tracked against (a keyframe made from this frame is
+        not in that snapshot: its pose is the frame's)."""
+        if self.ref_kf_id is None or frame.T_c_w is None:
+            return
+        kf = self.map.keyframes.get(self.ref_kf_id)
+        T_w_ref = self._snap.get(self.ref_kf_id, kf.T_w_c if kf is not None else None)
+        if T_w_ref is None:
+            return
+        T_c_ref = frame.T_c_w @ T_w_ref
+        self._last_ref = (self.ref_kf_id, T_c_ref)
+        if res is not None:
+            res.ref_kf_id, res.T_ref_c = self.ref_kf_id, se3_inv(T_c_ref)
 
     def _refresh_last(self) -> None:
         """The last frame's pose from its reference keyframe's current pose (ORB-SLAM's
@@ -278,9 +295,9 @@ class Tracker:
         the motion-model prediction and the jump checks must use the map as it is now."""
         if self._last_ref is None or self.last is None:
             return
-        ref = self.map.keyframes.get(self._last_ref[0])
-        if ref is not None:
-            self.last.T_c_w = self._last_ref[1] @ se3_inv(ref.T_w_c)
+        T_w_ref = self._snap.get(self._last_ref[0])
+        if T_w_ref is not None:
+            self.last.T_c_w = self._last_ref[1] @ se3_inv(T_w_ref)
 
     def _local_keyframes(self) -> list[int]:
         """Keyframes observing the last frame's points (most shared first) + the newest ones."""

@@ -45,3 +45,30 @@ def test_moving_synthetic_scene_tracks_with_keyframes_and_local_ba(tmp_path: Pat
     assert s["ate"]["rmse_m"] < 0.05
     gt_len = np.linalg.norm(np.diff(seq.groundtruth.p, axis=0), axis=1).sum()
     assert gt_len > 0.5                       # it really moved
+
+
+def test_map_moved_between_frames_is_followed_not_rejected() -> None:
+    """A local BA moving the map between two frames (here: the whole map shifted 0.3 m) must
+    not look like a pose jump: the last frame is re-expressed on its reference keyframe."""
+    from device.run import camera_of
+    from slam.camera import se3_inv
+    from slam.features import OrbExtractor
+    from slam.map import Map
+    from slam.tracking import Tracker, TrackState
+
+    seq = SyntheticSequence(8, seed=5, speed=1.0, width=376, height=240)
+    cam, rect = camera_of(seq)
+    mp = Map()
+    tr = Tracker(cam, OrbExtractor(600), mp)
+    T0 = np.asarray(rect.T_B_C0rect, np.float64)
+    for i in range(4):
+        res = tr.track(i, int(seq.cam_t_ns[i]), *rect.remap(*seq.load_stereo(i)), T_w_c_init=T0)
+        assert tr.state == TrackState.OK
+    before = res.T_w_c
+    shift = np.eye(4)
+    shift[:3, 3] = [0.3, 0.0, 0.0]
+    mp.transform_world(shift)                     # the tracker is not told
+    res = tr.track(4, int(seq.cam_t_ns[4]), *rect.remap(*seq.load_stereo(4)), T_w_c_init=T0)
+    assert res.event == "tracked" and tr.counters["pnp_fallback"] == 0
+    step = se3_inv(shift @ before) @ res.T_w_c    # motion in the moved map: one frame's worth
+    assert np.linalg.norm(step[:3, 3]) < 0.1
