@@ -103,6 +103,9 @@ class RunConfig:
     # × the calibration yaml's IMU noise densities (gyro, acc; not the random walks) in the
     # preintegration: 1 = the yaml as is (datasheet values, optimistic on a vibrating MAV)
     imu_noise_scale: float = 1.0
+    # local mapping fuses each new keyframe's points with its neighbours' (slam.point_fusion;
+    # ORB-SLAM3 SearchInNeighbors); False = every keyframe keeps its own points (ablation)
+    point_fusion: bool = True
 
 
 @dataclass

@@ -61,6 +61,23 @@ def graph_json(graph: Any, kf_log: list[dict[str, Any]], mode: str, imu_weight: 
             "edges": [[int(a), int(b), float(w)] for a, b, w in graph.edges()]}
 
 
+def _fusion_summary(lm_stats: list[LocalMapStats], graph: Any, min_w: int) -> dict[str, Any]:
+    """Point-fusion counts and the covisibility the policies see: covisible neighbours per
+    keyframe with ≥ min_w shared points (final graph; mean, p50, p90)."""
+    fz = [s.fusion for s in lm_stats if s.fusion is not None]
+    with_nb = [sum(1 for w in graph.covisibility_row(k).values() if w >= min_w)
+               for k in graph.ids()]
+    return {"fusion": {"keyframes": len(fz), "added": int(sum(f.added for f in fz)),
+                       "merged": int(sum(f.merged for f in fz)),
+                       "targets_mean": float(np.mean([f.targets for f in fz])) if fz else 0.0,
+                       "ms": percentiles(f.ms for f in fz)},
+            "covisible_neighbours": {"min_shared": min_w,
+                                     "mean": float(np.mean(with_nb)) if with_nb else 0.0,
+                                     "p50": float(np.median(with_nb)) if with_nb else 0.0,
+                                     "p90": float(np.percentile(with_nb, 90)) if with_nb
+                                     else 0.0}}
+
+
 def _ba_parts(lm_stats: list[LocalMapStats]) -> dict[str, Any]:
     """Percentiles of the local-BA parts (extract, solve, transfer, apply; ms)."""
     ok = [s.ba.extra for s in lm_stats if not s.error and s.ba is not None and s.ba.extra
@@ -116,8 +133,15 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     anchors: set[int] = set()
     lm_stats: list[LocalMapStats] = []
 
+    kf_log_by_id: dict[int, dict[str, Any]] = {}
+
     def on_lm(st: LocalMapStats) -> None:
         lm_stats.append(st)
+        if st.kf_id in kf_log_by_id and st.kf_id in st.covis_rows:   # after point fusion
+            kf_log_by_id[st.kf_id]["covis"] = {str(a): int(w)
+                                               for a, w in st.covis_rows[st.kf_id].items()}
+        if st.covis_rows and edge_link is not None and hasattr(edge_link, "on_covisibility"):
+            edge_link.on_covisibility(st.covis_rows)
         if st.skipped:
             return
         kf = mp.keyframes.get(st.kf_id)
@@ -131,7 +155,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                          orb.scale_factor, run.ba_iterations,
                          anchor_pool=lambda: sorted(anchors), on_done=on_lm,
                          imu_edges=inertial,
-                         ba_process=run.local_mapping_thread and run.local_ba_process)
+                         ba_process=run.local_mapping_thread and run.local_ba_process,
+                         fusion=run.point_fusion)
     if run.local_mapping_thread:
         mapper.start()
     imu: ImuFrontend | None = None
@@ -229,12 +254,13 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             kf_log.append({"id": kf.id, "t_s": kf.t_ns * 1e-9, "event": res.event,
                            "imu_to_previous": bool(inertial and kf.preint is not None),
                            "covis": {str(a): int(w) for a, w in covis.items()}})
+            kf_log_by_id[kf.id] = kf_log[-1]
+            if edge_link is not None:       # before local mapping can update its covisibility
+                edge_link.on_keyframe(kf)
             mapper.submit(kf.id)
             tel.emit("keyframe", seq_t, {"kf_id": kf.id, "t_s": kf.t_ns * 1e-9,
                                          "role": "local", "T_w_b": (kf.T_w_c @ T_C_B).ravel()})
             tel.emit("kf_event", seq_t, {"kf_id": kf.id, "event": "created"})
-            if edge_link is not None:
-                edge_link.on_keyframe(kf)
         if edge_link is not None:
             edge_link.tick(seq_t)
             for kf_id, T_w_c in edge_link.poll_map():
@@ -274,7 +300,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             "mean_local": float(np.mean([len(s.local) for s in ran])) if ran else 0,
             "mean_fixed": float(np.mean([len(s.fixed) for s in ran])) if ran else 0,
             "fixed_rules": sorted({s.fixed_rule for s in lm_stats if s.fixed_rule}),
-            "error_messages": [s.error for s in lm_stats if s.error][:10]},
+            "error_messages": [s.error for s in lm_stats if s.error][:10],
+            **_fusion_summary(lm_stats, graph, cfg.selection.min_covis_weight)},
         "anchors": len(anchors),
     }
     if fcache is not None:       # ORB/stereo timings of this run are the cache's

@@ -4,6 +4,8 @@
     on_keyframe(kf, covis=None)   a keyframe was inserted (slam.map.KeyFrame; covis = {other
                                   keyframe id: shared map points}, default kf.extra["covis"])
     on_keyframe_removed(kf_id)    the device culled a keyframe (it stops being a candidate)
+    on_covisibility(rows)         local mapping changed covisibility ({kf id: {other: shared
+                                  points}}, e.g. after point fusion): graph + messages follow
     tick(seq_time_s)              called once per frame; every `upload.window_s` it uploads
     poll_map() -> [(kf_id, T_w_c)] optimised poses merged since the last poll (K_g,user)
     close()
@@ -65,6 +67,7 @@ class EdgeLink(Protocol):
 
     def on_keyframe(self, kf: Any, covis: Mapping[int, int] | None = None) -> None: ...
     def on_keyframe_removed(self, kf_id: int) -> None: ...
+    def on_covisibility(self, rows: Mapping[int, Mapping[int, int]]) -> None: ...
     def tick(self, seq_time_s: float) -> None: ...
     def poll_map(self) -> list[tuple[int, np.ndarray]]: ...
     def close(self) -> None: ...
@@ -239,6 +242,23 @@ class Uploader:
                 self._imu[kid] = delta
             self._sizes[kid] = len(encode(keyframe_message(kf, cv, self.cam, self.dev)))
             self._created_bytes += self._sizes[kid]
+
+    def on_covisibility(self, rows: Mapping[int, Mapping[int, int]]) -> None:
+        """Replace the covisibility rows of known keyframes (unknown ids are ignored): the
+        upload graph and the messages not yet acked use the new counts (sizes re-measured)."""
+        with self._lock:
+            for kid, row in rows.items():
+                kid = int(kid)
+                if kid not in self._kfs:
+                    continue
+                cv = {int(a): int(w) for a, w in row.items() if int(a) != kid}
+                self._covis[kid] = cv
+                if kid in self.graph:
+                    self.graph.set_covisibility_row(kid, cv)
+                if kid not in self.acked:
+                    size = len(encode(keyframe_message(self._kfs[kid], cv, self.cam, self.dev)))
+                    self._created_bytes += size - self._sizes.get(kid, size)
+                    self._sizes[kid] = size
 
     def on_keyframe_removed(self, kf_id: int) -> None:
         """The device culled a keyframe: it is no longer a candidate (graph node removed)."""

@@ -70,6 +70,10 @@ class InProcEdgeLink:
         """See device.uploader.Uploader.on_keyframe."""
         self.uploader.on_keyframe(kf, covis)
 
+    def on_covisibility(self, rows: Any) -> None:
+        """See device.uploader.Uploader.on_covisibility."""
+        self.uploader.on_covisibility(rows)
+
     def on_keyframe_removed(self, kf_id: int) -> None:
         """See device.uploader.Uploader.on_keyframe_removed."""
         self.uploader.on_keyframe_removed(kf_id)
@@ -90,6 +94,36 @@ class InProcEdgeLink:
         while t < until_s:
             t = min(until_s, t + step_s)
             self.tick(t)
+
+    def settle(self, max_s: float = 10.0, step_s: float = 0.1) -> float:
+        """After the sequence: tick (no new keyframes) through one more upload window (the
+        keyframes created since the last window get their turn under the budget), then until
+        no upload is in flight, at most `max_s` seconds of link time; returns the time spent."""
+        t0 = t = self.link.now
+        first = min(max_s, self.uploader.window_s + step_s)
+        while t < t0 + first or (self.uploader.in_flight and t < t0 + max_s):
+            t = min(t0 + max_s, t + step_s)
+            self.tick(t)
+        return t - t0
+
+    def write_global_map(self, out_dir: str | Path, T_B_C: np.ndarray, groundtruth: Any = None,
+                         mode: str | None = None, settle_s: float = 10.0) -> dict[str, Any]:
+        """End of run: settle the uploads in flight, then write the edge's global map as
+        out_dir/global_map.txt (experiments.global_map_eval: TUM, body frame) and return its
+        summary entry (keyframes, loops, ATE vs `groundtruth`, settle time)."""
+        from experiments.global_map_eval import write_global_map
+
+        waited = self.settle(settle_s)
+        dev = self.uploader.dev
+        m = self.edge.global_map(dev)
+        if m is None:
+            return {"keyframes": 0, "source": "inproc edge", "settle_s": waited,
+                    "ate_error": f"no keyframe of {dev} reached the edge"}
+        info = write_global_map(Path(out_dir), m, T_B_C, groundtruth, mode,
+                                source="inproc edge (live map)")
+        info.update(settle_s=waited, uploaded=len(self.uploader.acked),
+                    in_flight=len(self.uploader.in_flight))
+        return info
 
     def summary(self) -> dict[str, Any]:
         """Uploader summary + edge counters."""

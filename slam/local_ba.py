@@ -19,6 +19,8 @@ GIL for a whole call, which would stall tracking in a thread):
    else meanwhile), points still valid, outlier observations removed. Nothing is applied if
    the map changed world frame (`Map.world_version`) since the problem was built, or if a
    local keyframe moved more than MAX_MOVE_M (a diverged solve; `BASolution.rejected`).
+   Keyframes inserted while the BA ran (and their new points) move rigidly with the
+   correction of the problem's newest keyframe (`BASolution.propagated`).
 `local_bundle_adjustment` = the three steps inline.
 """
 
@@ -115,6 +117,7 @@ class BASolution:
     skipped: str = ""
     aborted: bool = False         # stopped early by should_stop (a newer keyframe waits)
     rejected: str = ""            # set by apply_solution when not applied (why)
+    propagated: int = 0           # newer keyframes moved with the newest one's correction
 
 
 MIN_KF_OBSERVATIONS = 20     # a local keyframe seeing fewer map points is held fixed
@@ -325,6 +328,7 @@ def apply_solution(map_: Map, prob: BAProblem, sol: BASolution) -> int:
                 kf.bias = sol.biases[i].copy()
         valid = map_.is_valid(prob.point_ids)
         map_.set_points(prob.point_ids[valid], sol.points[valid])
+        sol.propagated = _propagate_to_newer(map_, prob, sol)
         n = 0
         for o in sol.outliers.tolist():
             k = int(prob.kf_ids[prob.obs_kf[o]])
@@ -336,6 +340,30 @@ def apply_solution(map_: Map, prob: BAProblem, sol: BASolution) -> int:
     return n
 
 
+def _propagate_to_newer(map_: Map, prob: BAProblem, sol: BASolution) -> int:
+    """Keyframes inserted while the BA ran (ids above the problem's newest) were tracked
+    against the uncorrected map: move them, and the points they created, rigidly with the
+    correction of the problem's newest keyframe (when it is local), so the map stays
+    consistent until their own BA. Returns how many keyframes were moved."""
+    newest = int(prob.kf_ids.max())
+    loc = prob.local_ids
+    newer = [k for k in map_.keyframes if k > newest]
+    if not newer or newest not in loc or prob.T_w_c0 is None:
+        return 0
+    i = loc.index(newest)
+    T_corr = (sol.poses[i] @ prob.T_B_C) @ se3_inv(prob.T_w_c0[i])
+    for k in newer:
+        kf = map_.keyframes[k]
+        kf.T_w_c = T_corr @ kf.T_w_c
+        if kf.velocity_w is not None:
+            kf.velocity_w = T_corr[:3, :3] @ kf.velocity_w
+    pids = map_.recent_point_ids(newest + 1)
+    if len(pids):
+        P = map_.points(pids)
+        map_.set_points(pids, P @ T_corr[:3, :3].T + T_corr[:3, 3])
+    return len(newer)
+
+
 def result_of(prob: BAProblem, sol: BASolution, n_removed: int) -> BAResult:
     """BAResult counts of a solved problem (times filled by the caller)."""
     return BAResult(n_local=prob.n_local, n_fixed=len(prob.kf_ids) - prob.n_local,
@@ -343,7 +371,8 @@ def result_of(prob: BAProblem, sol: BASolution, n_removed: int) -> BAResult:
                     n_imu_factors=sol.n_imu_factors, n_outliers_removed=n_removed,
                     iterations=sol.iterations, initial_error=sol.initial_error,
                     final_error=sol.final_error, skipped=sol.skipped,
-                    extra={"aborted": sol.aborted, "rejected": sol.rejected})
+                    extra={"aborted": sol.aborted, "rejected": sol.rejected,
+                           "propagated": sol.propagated})
 
 
 def local_bundle_adjustment(map_: Map, local_ids: list[int], fixed_ids: list[int],

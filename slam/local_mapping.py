@@ -38,6 +38,7 @@ from slam.local_ba import (
     result_of,
 )
 from slam.map import Map
+from slam.point_fusion import FusionStats, fuse_keyframe
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,8 @@ class LocalMapStats:
     ba: BAResult | None = None
     error: str = ""
     skipped: str = ""          # selection + BA not run (e.g. "queued": newer keyframes wait)
+    fusion: FusionStats | None = None
+    covis_rows: dict[int, dict[int, int]] = field(default_factory=dict)  # rows updated
 
 
 class LocalMapper:
@@ -69,7 +72,7 @@ class LocalMapper:
                  anchor_pool: Callable[[], Sequence[int]] | None = None,
                  on_done: Callable[[LocalMapStats], None] | None = None,
                  imu_edges: bool | None = None, ba_process: bool = False,
-                 interrupt: bool = True) -> None:
+                 interrupt: bool = True, fusion: bool = True) -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -95,6 +98,7 @@ class LocalMapper:
         self.n_aborted = 0
         self.n_skipped = 0
         self.n_rejected = 0               # solved BAs not applied (stale / diverged)
+        self.fusion = fusion              # map-point fusion with the neighbours (point_fusion)
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -173,16 +177,25 @@ class LocalMapper:
         st = LocalMapStats(kf_id)
         t0 = time.perf_counter()
         kf = self.map.keyframes[kf_id]
+        if self.fusion:
+            st.fusion = fuse_keyframe(self.map, kf_id, self.cam)
         covis = self.map.covisibility(kf_id)
         kf.extra["covis"] = covis
+        st.covis_rows[kf_id] = covis
+        changed = st.fusion.changed if st.fusion is not None else ()
+        for a in changed:
+            if a != kf_id and a in self.map.keyframes:
+                row = self.map.covisibility(a)
+                self.map.keyframes[a].extra["covis"] = row
+                st.covis_rows[a] = row
         with self.graph_lock:
             ids = self.graph.ids()
             imu_prev = (self.imu_edges and kf.preint is not None and len(ids) > 0
                         and kf.prev_kf_id == ids[-1])
             self.graph.add_keyframe(kf_id, imu_to_previous=imu_prev)
-            for other, w in covis.items():
-                if other in self.graph:
-                    self.graph.set_covisibility(kf_id, other, w)
+            for a, row in st.covis_rows.items():
+                if a in self.graph:
+                    self.graph.set_covisibility_row(a, row)
         st.culled_points = self._cull_points(kf_id)
         t1 = time.perf_counter()
         st.covis_ms = (t1 - t0) * 1e3

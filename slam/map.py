@@ -147,6 +147,31 @@ class Map:
             self._obs[pid][kf.id] = kp_idx
             kf.point_ids[kp_idx] = pid
 
+    def replace_point(self, old: int, new: int) -> list[int]:
+        """Merge point `old` into `new` (ORB-SLAM's MapPoint::Replace): every keyframe seeing
+        old now sees new at the same keypoint, unless it already sees new (then old's
+        keypoint is unlinked); tracking counters are added; old is invalidated. Returns the
+        ids of the keyframes that observed old."""
+        with self.lock:
+            if old == new or not self._valid[old] or not self._valid[new]:
+                return []
+            obs_old, obs_new = self._obs[old], self._obs[new]
+            for kf_id, i in obs_old.items():
+                kf = self.keyframes.get(kf_id)
+                if kf_id in obs_new:
+                    if kf is not None and kf.point_ids[i] == old:
+                        kf.point_ids[i] = -1
+                    continue
+                obs_new[kf_id] = i
+                if kf is not None:
+                    kf.point_ids[i] = new
+            self._visible[new] += self._visible[old]
+            self._found[new] += self._found[old]
+            self._valid[old] = False
+            self._obs[old] = {}
+            self.version += 1
+            return list(obs_old)
+
     def remove_observation(self, pid: int, kf_id: int) -> None:
         """Unlink one observation (e.g. a BA outlier); the point dies with < 1 observation."""
         with self.lock:

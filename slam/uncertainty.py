@@ -137,6 +137,20 @@ class PoseGraph:
         self._require(b)
         return self._covis[a].get(b, 0)
 
+    def covisibility_row(self, a: int) -> dict[int, int]:
+        """{b: raw shared map points} of every pair (a, b) recorded (a copy)."""
+        return dict(self._covis[self._require(a)])
+
+    def set_covisibility_row(self, a: int, counts: dict[int, int]) -> None:
+        """Make a's covisibility pairs exactly `counts` (pairs to keyframes not in the graph
+        are ignored; recorded pairs missing from counts are set to 0)."""
+        a = self._require(a)
+        for b in set(self._covis[a]) | set(counts):
+            if b != a and b in self._order:
+                w = int(counts.get(b, 0))
+                if w != self._covis[a].get(b, 0):
+                    self.set_covisibility(a, b, w)
+
     def has_imu_edge(self, a: int, b: int) -> bool:
         return b in self._imu[self._require(a)]
 
