@@ -105,6 +105,23 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
     return up, close
 
 
+def _global_map(link: Any, out: Path, T_B_C: Any, gt: Any, mode: str,
+                summary: dict[str, Any]) -> None:
+    """End of an edge run: the link writes the edge's global map (out/global_map.txt, Fig. 4)
+    and its entry joins summary.json (`--edge inproc`; a zenoh run's map is taken from the edge
+    store at evaluation, experiments.global_map_eval)."""
+    from adaptslam.paths import atomic_write_text
+
+    try:
+        summary["global_map"] = link.write_global_map(out, T_B_C, gt, mode)
+        if hasattr(link, "summary"):    # the uploads of the settling window count too
+            summary["edge_link"] = link.summary()
+    except Exception as e:  # the device run is complete: never lose it to this
+        logging.getLogger(__name__).warning("global map not written: %s", e)
+        summary["global_map"] = {"keyframes": 0, "ate_error": f"{type(e).__name__}: {e}"}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
+
+
 def _main(args: argparse.Namespace) -> int:
     from adaptslam.config import load_config
     from adaptslam.paths import results_root
@@ -139,6 +156,8 @@ def _main(args: argparse.Namespace) -> int:
     try:
         summary = run_device(cfg, out, link, telemetry, sequence=seq,
                              record_graph=args.record_graph)
+        if link is not None and hasattr(link, "write_global_map"):
+            _global_map(link, out, rect.T_B_C0rect, seq.groundtruth, cfg.run.mode, summary)
     finally:
         for c in [link, *closers]:
             if c is not None and hasattr(c, "close"):
@@ -150,8 +169,12 @@ def _main(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2, default=float))
     else:
         ate = summary.get("ate", {}).get("rmse_m")
+        gm = summary.get("global_map") or {}
+        gm_ate = (gm.get("ate") or {}).get("rmse_m")
+        gm_txt = "" if not gm else (f", edge global map {gm.get('keyframes', 0)} keyframes ATE "
+                                    + ("n/a" if gm_ate is None else f"{gm_ate:.4f} m"))
         print(f"{summary['sequence']} {summary['mode']} policy={summary['policy']}: "
               f"{summary['tracked']}/{summary['frames']} frames tracked, "
               f"{summary['keyframes']} keyframes, {summary['fps']:.1f} fps, "
-              f"ATE {'n/a' if ate is None else f'{ate:.4f} m'} → {out}")
+              f"ATE {'n/a' if ate is None else f'{ate:.4f} m'}{gm_txt} → {out}")
     return 0

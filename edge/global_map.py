@@ -174,6 +174,19 @@ class DeviceMap:
         """Run iSAM2 on whatever was added."""
         self.graph.update(n_iter)
 
+    def keyframe_poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The global map K_g,edge now: (kf ids int64 (N,), t_ns int64 (N,), T_w_c (N,4,4)),
+        the current optimised estimate (pending factors solved first; world ← rectified left
+        camera, metres, in the device's world frame), ordered by keyframe time."""
+        if self.graph.pending():
+            self.graph.update()
+        poses = self.graph.poses()
+        ids = sorted((k for k in self.kfs if k in poses), key=lambda k: (self.kfs[k].t_ns, k))
+        if not ids:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4))
+        return (np.array(ids, np.int64), np.array([self.kfs[k].t_ns for k in ids], np.int64),
+                np.stack([poses[k] for k in ids]))
+
     def new_version(self) -> tuple[int, np.ndarray, np.ndarray] | None:
         """Bump the version if any keyframe is new or moved: (version, ids, poses) or None."""
         if self.graph.pending():

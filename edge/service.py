@@ -56,6 +56,26 @@ class EdgeParams:
     map: MapParams = field(default_factory=MapParams)
 
 
+def load_device_map(store: EdgeStore, dev: str, params: EdgeParams | None = None
+                    ) -> DeviceMap:
+    """Rebuild device `dev`'s map from `store`: stored keyframes in arrival order (no loop
+    search), the stored loops, one optimisation, then the stored versions replayed."""
+    p = params or EdgeParams()
+    m = DeviceMap(dev, p.map)
+    msgs = store.keyframes(dev)
+    for b in msgs:
+        kf = decode(b, KeyframeUpload)
+        assert isinstance(kf, KeyframeUpload)
+        m.insert(kf, detect=False)
+    for a, b, T, _ in store.loops(dev):
+        m.add_loop(a, b, T)
+    if msgs:
+        m.optimise(p.loop_iters)
+    for v, ids, poses in store.versions(dev):
+        m.apply_version(v, ids, poses)
+    return m
+
+
 class EdgeService:
     """See module doc. `store` None = an in-memory SQLite store (no restart recovery, but a
     device freed after a timeout is still reloaded when it comes back)."""
@@ -146,22 +166,19 @@ class EdgeService:
 
     def _load(self, dev: str) -> DeviceMap:
         """A device's map from the store (empty if none): keyframes, loops, versions."""
-        m = DeviceMap(dev, self.p.map)
-        msgs = self.store.keyframes(dev)
-        for b in msgs:
-            kf = decode(b, KeyframeUpload)
-            assert isinstance(kf, KeyframeUpload)
-            m.insert(kf, detect=False)
-        for a, b, T, _ in self.store.loops(dev):
-            m.add_loop(a, b, T)
-        if msgs:
-            m.optimise(self.p.loop_iters)
-        for v, ids, poses in self.store.versions(dev):
-            m.apply_version(v, ids, poses)
-        if msgs:
+        m = load_device_map(self.store, dev, self.p)
+        if m.kfs:
             self.counters["devices_loaded"] += 1
             log.info("device %s: reloaded %d keyframes, %d loops, map version %d",
-                     dev, len(msgs), len(m.loops), m.version)
+                     dev, len(m.kfs), len(m.loops), m.version)
+        return m
+
+    def global_map(self, dev: str) -> DeviceMap | None:
+        """Device `dev`'s global map: the live one, else rebuilt from the store (as on a
+        restart; not kept in memory); None if the edge never stored a keyframe of it."""
+        m = self.maps.get(dev)
+        if m is None and self.store.keyframe_ids(dev):
+            m = load_device_map(self.store, dev, self.p)
         return m
 
     def _on_keyframe(self, kf: KeyframeUpload, raw: bytes) -> None:

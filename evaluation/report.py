@@ -155,6 +155,7 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
         notes.append("ATE not computed: " + ("no estimate" if inp.estimate is None
                                              else "no ground truth found"))
     values = mt.run_metrics(inp.records, ate)
+    values.update(global_map_metrics(Path(run_dir), gt, align, notes))
     if rpe_res:
         values["rpe_1m_rmse"] = (rpe_res["rmse_m"], "m")
     if inp.estimate is not None:
@@ -196,6 +197,36 @@ def write_run_report(run_dir: Path, *, out_dir: Path | None = None, db: Path | N
     atomic_write_text(out / "metrics.json", json.dumps(metrics_json, indent=1, default=float))
     return {"run_id": run_id, "metrics": values, "files": files, "status": status,
             "seconds": time.perf_counter() - t0, "notes": notes}
+
+
+GLOBAL_MAP_FILE = "global_map.txt"
+
+
+def global_map_metrics(run_dir: Path, gt: PoseArrays | None, align: str, notes: list[str]
+                       ) -> dict[str, tuple[float | None, str]]:
+    """Metrics of the edge's global map (run_dir/global_map.txt: TUM, body frame, one pose per
+    keyframe on the edge; experiments.global_map_eval): global_map_keyframes and, with ground
+    truth, global_map_ate_rmse / _mean / _max / _n_matched — the same ate_rmse (association,
+    alignment) as the device ATE. Empty without the file; a failure becomes a note."""
+    path = Path(run_dir) / GLOBAL_MAP_FILE
+    if not path.is_file():
+        return {}
+    rows = [ln for ln in path.read_text(encoding="utf-8").splitlines()
+            if ln.strip() and not ln.lstrip().startswith("#")]
+    out: dict[str, tuple[float | None, str]] = {"global_map_keyframes": (len(rows), "keyframes")}
+    if gt is None or len(rows) < 3:
+        notes.append("global-map ATE not computed: " + (
+            "no ground truth" if gt is None else f"{len(rows)} keyframes on the edge"))
+        return out
+    try:
+        a = ate_rmse(gt, read_tum(path), align=align)  # type: ignore[arg-type]
+    except ValueError as e:
+        notes.append(f"global-map ATE not computed: {e}")
+        return out
+    for k in ("rmse", "mean", "max"):
+        out[f"global_map_ate_{k}"] = (a[f"{k}_m"], "m")
+    out["global_map_ate_n_matched"] = (a["n_matched"], "poses")
+    return out
 
 
 def summary_latency(summary: dict[str, Any]) -> dict[str, dict[str, float]]:

@@ -304,7 +304,11 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
     a run is complete only with a finite RMS ATE."""
     from evaluation.report import write_run_report
     from evaluation.store import ResultsStore
+    from experiments.global_map_eval import ensure_global_map
 
+    src = device_dir or run_dir
+    if spec.edge != "none":      # zenoh/compose: the edge's map from its store (Fig. 4)
+        ensure_global_map(src, spec.sequence, spec.mode, (run_dir, src.parent))
     with _EVAL_LOCK:
         res = write_run_report(device_dir or run_dir, out_dir=run_dir, db=db, run_id=spec.key,
                                rrd=False)
@@ -360,6 +364,10 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     for k in ("mean_local", "mean_fixed", "errors"):
         if isinstance(lm.get(k), int | float):
             out[f"summary.local_mapping.{k}"] = (float(lm[k]), "")
+    gm = s.get("global_map") if isinstance(s.get("global_map"), dict) else {}
+    for k, unit in (("keyframes", "keyframes"), ("loops", "loops"), ("settle_s", "s")):
+        if isinstance(gm.get(k), int | float):
+            out[f"summary.global_map.{k}"] = (float(gm[k]), unit)
     return out
 
 
