@@ -133,6 +133,18 @@ class Claim:
     metric: str = "ate_rmse"
     where: tuple[tuple[str, object], ...] = ()     # spec field equalities selecting cells
     against: tuple[tuple[str, object], ...] = ()   # for "increase": fields of group B
+    # used instead of `metric` when no run of the sweep section recorded `metric` (the report
+    # says which one it judged)
+    fallback: str | None = None
+
+
+GLOBAL_MAP_METRIC = "global_map_ate_rmse"    # RMS ATE of the edge's global map (Fig. 4)
+DEVICE_ATE_METRIC = "ate_rmse"               # RMS ATE of the device trajectory
+METRIC_LABELS = {
+    GLOBAL_MAP_METRIC: "RMS ATE of the edge's global map (the keyframes uploaded to the edge, "
+                       "after its global optimisation / loop closing; global_map.txt)",
+    DEVICE_ATE_METRIC: "RMS ATE of the device trajectory (every tracked frame; trajectory.txt)",
+}
 
 
 _T1 = {"random": 133.0, "drop_oldest": 139.9, "orbbuf": 149.3, "bruteforce": 863.4,
@@ -156,9 +168,11 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("fig3", "Fig. 3: at l_loc=10 AdaptSLAM 0.09 m vs ORBBuf 0.12 m", "reduction",
           1 - 0.09 / 0.12, baseline="orbbuf", where=(("l_loc", 10),)),
     Claim("fig4", "Fig. 4a: AdaptSLAM vs ORBBuf, half the keyframes uploaded, V-SLAM",
-          "reduction", 0.27, baseline="orbbuf", where=(("mode", "stereo"),)),
+          "reduction", 0.27, baseline="orbbuf", where=(("mode", "stereo"),),
+          metric=GLOBAL_MAP_METRIC, fallback=DEVICE_ATE_METRIC),
     Claim("fig4", "Fig. 4b: AdaptSLAM vs ORBBuf, half the keyframes uploaded, VI-SLAM",
-          "reduction", 0.46, baseline="orbbuf", where=(("mode", "stereo-inertial"),)),
+          "reduction", 0.46, baseline="orbbuf", where=(("mode", "stereo-inertial"),),
+          metric=GLOBAL_MAP_METRIC, fallback=DEVICE_ATE_METRIC),
     Claim("fig5", "Fig. 5: AdaptSLAM vs ORBBuf at 80 Mbit/s (V102)", "reduction", 0.62,
           baseline="orbbuf", where=(("bandwidth", 80.0),)),
     Claim("fig5", "Fig. 5: AdaptSLAM vs ORBBuf at 40 Mbit/s (V102)", "reduction", 0.78,

@@ -95,9 +95,37 @@ def _field(spec: dict[str, Any], name: str) -> Any:
     return spec.get(name)
 
 
-def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]]
+GLOBAL_MAP_SWEEPS: tuple[str, ...] = ("fig4",)   # the paper reports the edge's global map
+
+
+def _has(rows: Iterable[dict[str, Any]], metric: str) -> bool:
+    return any(r["status"] == "complete" and r["metrics"].get(metric) is not None
+               for r in rows)
+
+
+def claim_metric(claim: cl.Claim, rows: list[dict[str, Any]]) -> str:
+    """The metric `claim` is judged on: its own when a complete row has it, else its fallback."""
+    if claim.fallback is None or _has(rows, claim.metric):
+        return claim.metric
+    return claim.fallback
+
+
+def sweep_metric(sweep: Sweep, rows: list[dict[str, Any]]) -> tuple[str, bool]:
+    """(metric of the section's table, True when it is the device-ATE fallback of a sweep that
+    reports the global map)."""
+    if sweep.name == "table1":
+        return cl.LATENCY_METRIC, False
+    if sweep.name in GLOBAL_MAP_SWEEPS:
+        ok = _has(rows, cl.GLOBAL_MAP_METRIC)
+        return (cl.GLOBAL_MAP_METRIC, False) if ok else (cl.DEVICE_ATE_METRIC, True)
+    return cl.DEVICE_ATE_METRIC, False
+
+
+def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None = None
                 ) -> list[tuple[list[float], list[float]]]:
-    """(values A, values B) per cell for `claim` from complete rows."""
+    """(values A, values B) per cell for `claim` from complete rows, on `metric` (default:
+    claim_metric)."""
+    metric = metric or claim_metric(claim, rows)
     def vals(select: tuple[tuple[str, object], ...], policy: str, drop: tuple[str, ...]
              ) -> dict[tuple[Any, ...], list[float]]:
         g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
@@ -107,7 +135,7 @@ def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]]
                 continue
             if any(_field(s, k) != v for k, v in select):
                 continue
-            v = r["metrics"].get(claim.metric)
+            v = r["metrics"].get(metric)
             if v is not None and np.isfinite(v):
                 g[_cell_of(s, drop)].append(float(v))
         return g
@@ -194,8 +222,9 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                    out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
     from evaluation import plots
 
-    metric = cl.LATENCY_METRIC if sweep.name == "table1" else "ate_rmse"
+    metric, fallback = sweep_metric(sweep, rows)
     unit = "ms" if sweep.name == "table1" else "m"
+    gmap = sweep.name in GLOBAL_MAP_SWEEPS
     max_frames, edge, rev = variant
     label = ("full sequences" if max_frames is None else f"first {max_frames} frames") + (
         ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}")
@@ -213,12 +242,27 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
         L += [f"Code revision of these runs: `{rev[:12]}"
               f"{'+dirty' if rev.endswith('+dirty') else ''}` (runs of other revisions are "
               "reported in their own sections).", ""]
+    if gmap and not fallback:
+        L += [f"ATE in this table and its claims: **{cl.METRIC_LABELS[metric]}**, as the "
+              "paper's Fig. 4; `device ATE` is the device trajectory's, for comparison; `N failed` "
+              "includes complete runs without a global-map ATE (< 3 keyframes on the edge).", ""]
+    elif gmap:
+        L += ["ATE in this table and its claims: **fallback to the "
+              f"{cl.METRIC_LABELS[metric]}** — no run of this section recorded the edge's "
+              "global-map ATE (runs made before global_map.txt was written, or without an "
+              "edge). The paper's Fig. 4 reports the global map's ATE.", ""]
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
-    head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean [{unit}] " \
-           f"| std | 95% CI | tracked | KFs | uploaded | mean K_loc | LM errors |"
-    L += [head, "|" + "---|" * 15]
+    what = ("global-map ATE" if metric == cl.GLOBAL_MAP_METRIC else
+            "device ATE (fallback)" if fallback else "")
+    head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean " \
+           f"{what + ' ' if what else ''}[{unit}] | std | 95% CI | tracked | KFs | uploaded " \
+           f"| mean K_loc | LM errors |"
+    extra = gmap and not fallback
+    if extra:
+        head += " device ATE [m] | KFs on edge |"
+    L += [head, "|" + "---|" * (17 if extra else 15)]
     defined = [s.policy for s in sweep.expand(trials=1)]
     order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
@@ -239,7 +283,9 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                  f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
                  f"{_mean_of(rs, 'summary.keyframes', 0)} | "
                  f"{_mean_of(rs, 'summary.kf_uploaded_fraction', 2)} | "
-                 f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} |")
+                 f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} |"
+                 + (f" {_mean_of(rs, cl.DEVICE_ATE_METRIC, 4)} | "
+                    f"{_mean_of(rs, 'global_map_keyframes', 0)} |" if extra else ""))
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok
     if sweep.name == "table1":
@@ -265,7 +311,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                                          f"{sweep.name} {panel}: local map latency")
         else:
             plots.plot_ate_by_policy(out_dir / img_rel / name, groups,
-                                     f"{sweep.name} {panel}: RMS ATE over trials")
+                                     f"{sweep.name} {panel}: RMS {what or 'ATE'} over trials")
         files.append(f"{img_rel}/{name}")
     if files:
         L += [""] + [f"![{f}]({f})" for f in files]
@@ -273,18 +319,20 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
           "|---|---|---|---|---|---|---|"]
     results = []
     for c in (c for c in cl.CLAIMS if c.sweep == sweep.name):
-        est = cl.estimate(c.kind, claim_pairs(c, rows))
+        cm = claim_metric(c, rows)
+        est = cl.estimate(c.kind, claim_pairs(c, rows, cm))
         v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
         results.append({"sweep": sweep.name, "claim": c.text, "paper": c.paper, "verdict": v,
                         "ours": None if est is None else est.value,
                         "ci": None if est is None else (est.lo, est.hi),
                         "cells": 0 if est is None else est.cells,
                         "min_trials": 0 if est is None else est.min_trials,
-                        "max_frames": max_frames, "code_rev": rev})
+                        "max_frames": max_frames, "code_rev": rev, "metric": cm})
+        text = c.text if cm == c.metric else f"{c.text} (judged on {cm}: fallback)"
         if est is None:
-            L.append(f"| {c.text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
+            L.append(f"| {text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
         else:
-            L.append(f"| {c.text} | {_pct(c.paper, c.kind)} | {_pct(est.value, c.kind)} | "
+            L.append(f"| {text} | {_pct(c.paper, c.kind)} | {_pct(est.value, c.kind)} | "
                      f"[{_pct(est.lo, c.kind)}, {_pct(est.hi, c.kind)}] | {est.cells} | "
                      f"{est.min_trials} | **{v}** |")
     failed = [r for r in rows if r["status"] != "complete"]
@@ -359,7 +407,11 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
         ours = "–" if c["ours"] is None else _pct(c["ours"], kind)
         mf = ("" if c["max_frames"] is None else f" (first {c['max_frames']} frames)") + (
             f" @{c['code_rev'][:7]}" if c.get("code_rev") else "")
-        L.append(f"| {c['sweep']}{mf} | {c['claim']} | {_pct(c['paper'], kind)} | {ours} | "
+        on = {cl.GLOBAL_MAP_METRIC: " [global-map ATE]"}.get(c.get("metric") or "", "")
+        if c.get("metric") and c["metric"] == next(
+                (x.fallback for x in cl.CLAIMS if x.text == c["claim"]), None):
+            on = " [device ATE: fallback]"
+        L.append(f"| {c['sweep']}{mf} | {c['claim']}{on} | {_pct(c['paper'], kind)} | {ours} | "
                  f"{c['verdict']} |")
     L += ["", "## Sequences used", ""]
     L += [f"- {n}: {k}" for n, k in sequence_kinds(used_seqs).items()] or ["- none yet"]

@@ -97,3 +97,41 @@ def test_direction_needs_a_significant_effect() -> None:
     assert cl.verdict("ratio", 3.4, cl.Estimate(1.09, 0.82, 1.42, 1, 2)) == "not reproduced"
     assert cl.verdict("ratio", 3.4, cl.Estimate(1.2, 1.1, 1.3, 1, 5)) == "direction only"
     assert cl.verdict("reduction", 0.7, cl.Estimate(0.1, -0.05, 0.2, 2, 3)) == "not reproduced"
+
+
+def _fill_fig4(db: Path, global_map: bool) -> None:
+    """fig4 V101 stereo runs: device ATE equal for both policies, global-map ATE halved."""
+    specs = get_sweep("fig4").expand(trials=2, sequences=("V101",),
+                                     policies=("adaptslam", "orbbuf"))
+    with ResultsStore(db) as st:
+        for s in specs:
+            if s.mode != "stereo":
+                continue
+            rid = st.add_run({**store_meta(s), "status": "complete", "code_rev": "abc1234"})
+            mets = {"ate_rmse": (0.30, "m")}
+            if global_map:
+                mets.update(global_map_ate_rmse=(
+                    {"adaptslam": 0.20, "orbbuf": 0.40}[s.policy], "m"),
+                    global_map_keyframes=(40.0, "keyframes"))
+            st.add_metrics(rid, mets)
+
+
+@pytest.mark.parametrize("global_map", [True, False])
+def test_fig4_is_judged_on_the_global_map_ate(tmp_path: Path, global_map: bool) -> None:
+    db = tmp_path / "r.sqlite"
+    _fill_fig4(db, global_map)
+    res = write_paper_report(db, tmp_path / "p", sweeps=["fig4"])
+    c = next(c for c in res["claims"] if c["claim"].startswith("Fig. 4a")
+             and c.get("code_rev") == "abc1234")
+    md = Path(res["report"]).read_text()
+    if global_map:
+        assert c["metric"] == "global_map_ate_rmse" and c["ours"] == pytest.approx(0.5)
+        assert "ATE in this table and its claims: **RMS ATE of the edge's global map" in md
+        assert "| mean global-map ATE [m] |" in md and "| device ATE [m] | KFs on edge |" in md
+        assert "| adaptslam | 2 | 0 | 0.2000 | 0.0000 |" in md
+        assert "[global-map ATE]" in md
+    else:
+        assert c["metric"] == "ate_rmse" and c["ours"] == pytest.approx(0.0)
+        assert "**fallback to the RMS ATE of the device trajectory" in md
+        assert "| mean device ATE (fallback) [m] |" in md
+        assert "(judged on ate_rmse: fallback)" in md and "[device ATE: fallback]" in md
