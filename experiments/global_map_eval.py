@@ -107,11 +107,12 @@ def global_map_from_store(store_path: Path, out_dir: Path, T_B_C: np.ndarray,
                             source=f"edge store {Path(store_path).name} (replayed)")
 
 
-def ensure_global_map(device_dir: Path, sequence: str, mode: str | None = None,
+def ensure_global_map(device_dir: Path, sequence: Any, mode: str | None = None,
                       store_dirs: tuple[Path, ...] = ()) -> dict[str, Any] | None:
     """summary.json's global_map entry; when absent and an edge store is found in
     device_dir or `store_dirs` (an `--edge zenoh` / compose run), built from that store and
-    added to summary.json. None when there is neither."""
+    added to summary.json. `sequence`: a catalogue name or a loaded sequence (T_B_C, ground
+    truth). None when there is neither entry nor store."""
     p = Path(device_dir) / "summary.json"
     s = json.loads(p.read_text(encoding="utf-8")) if p.is_file() else {}
     if isinstance(s.get("global_map"), dict):
@@ -123,7 +124,7 @@ def ensure_global_map(device_dir: Path, sequence: str, mode: str | None = None,
         from device.run import camera_of
         from sequences import load_sequence
 
-        seq = load_sequence(sequence)
+        seq = load_sequence(sequence) if isinstance(sequence, str | Path) else sequence
         _, rect = camera_of(seq)
         info = global_map_from_store(store, Path(device_dir), rect.T_B_C0rect, seq.groundtruth,
                                      mode=mode)

@@ -21,7 +21,7 @@ from device.synthetic import SyntheticSequence
 from device.uploader import CameraInfo
 from evaluation.ate import as_pose_arrays
 from evaluation.report import write_run_report
-from experiments.global_map_eval import global_map_from_store
+from experiments.global_map_eval import ensure_global_map
 from experiments.inproc_edge import InProcEdgeLink
 from experiments.runner import summary_metrics
 from slam.camera import quat_wxyz_to_rotation
@@ -88,8 +88,15 @@ def test_inproc_run_writes_the_edge_global_map_and_its_ate(tmp_path: Path) -> No
     assert res["metrics"]["global_map_ate_rmse"][0] == pytest.approx(ate, rel=1e-9)
     assert res["metrics"]["global_map_keyframes"][0] == n
     assert summary_metrics(out)["summary.global_map.keyframes"][0] == n
-    # a zenoh / compose run has only the edge's store: replayed, it gives the same map
+    # a zenoh / compose run has only the edge's store (<run>/edge-store.sqlite beside the
+    # device dir): the evaluation replays it and gets the same map
     link.close()
-    rep = global_map_from_store(store, tmp_path / "replay", rect.T_B_C0rect, seq.groundtruth)
-    assert rep["keyframes"] == n
+    dev_dir = tmp_path / "device"
+    dev_dir.mkdir()
+    (dev_dir / "summary.json").write_text(json.dumps({"sequence": seq.name}))
+    rep = ensure_global_map(dev_dir, seq, "stereo", (tmp_path,))
+    assert rep is not None and rep["keyframes"] == n and "replayed" in rep["source"]
     assert rep["ate"]["rmse_m"] == pytest.approx(ate, abs=2e-3)
+    assert json.loads((dev_dir / "summary.json").read_text())["global_map"] == rep
+    assert np.loadtxt(dev_dir / "global_map.txt", ndmin=2).shape == (n, 8)
+    assert ensure_global_map(tmp_path / "replay", seq) is None     # no store, no entry
