@@ -450,9 +450,10 @@ class Tracker:
         n_ref = 0
         if ref is not None:
             rp = ref.point_ids[ref.point_ids >= 0]
-            # ORB-SLAM counts points seen by ≥ nMinObs observations; its local mapping adds
-            # observations by fusion/triangulation, which we do not, so count every point of
-            # the reference keyframe (ref_min_keyframes = 1) — else keyframes get far too sparse
+            # ORB-SLAM counts points seen by ≥ nMinObs observations. Measured with point
+            # fusion on (V102 render, stereo, adaptslam): ≥ 1 keyframe → 159 keyframes, ATE
+            # 0.062 m; ≥ 2 → 72, 1.12 m; ≥ 3 → 60, 0.25 m (no monocular triangulation here,
+            # so fewer points reach 2-3 observations): every point of the reference counts
             min_obs = 1 if n_kfs <= 2 else self.cfg.ref_min_keyframes
             n_ref = int((self.map.n_observations(rp) >= min_obs).sum())
         close = np.isfinite(frame.depth) & (frame.depth < self.th_depth)
