@@ -19,13 +19,12 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from netem.fidelity import _finish, _spawn, read_records
-from netem.nsutil import RECEIVER_IP, Topology, cleanup_stale, netns_available, ns_cmd, py_cmd
+from netem.nsutil import RECEIVER_IP, Topology, netns_available, ns_cmd, py_cmd
 
 pytestmark = [pytest.mark.netns, pytest.mark.integration]
 _reason = netns_available()
@@ -34,16 +33,6 @@ if _reason:
 ROOT = Path(__file__).resolve().parent.parent
 EDGE_EP = f"tcp/{RECEIVER_IP}:7447"
 
-
-@pytest.fixture
-def topo() -> Iterator[Topology]:
-    cleanup_stale()
-    t = Topology.new().create()
-    try:
-        yield t
-    finally:
-        t.destroy()
-        cleanup_stale()
 
 
 def start_edge(topo: Topology, store: Path) -> subprocess.Popen:

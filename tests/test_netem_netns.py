@@ -9,13 +9,12 @@ from __future__ import annotations
 import json
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from netem.fidelity import _finish, _spawn, read_records
-from netem.nsutil import RECEIVER_IP, Topology, cleanup_stale, netns_available, ns_cmd, py_cmd
+from netem.nsutil import RECEIVER_IP, Topology, netns_available, ns_cmd, py_cmd
 from traces import read_csv
 
 pytestmark = [pytest.mark.netns, pytest.mark.integration]
@@ -23,16 +22,6 @@ _reason = netns_available()
 if _reason:
     pytestmark.append(pytest.mark.skip(reason=f"network namespaces unavailable: {_reason}"))
 
-
-@pytest.fixture
-def topo() -> Iterator[Topology]:
-    cleanup_stale()
-    t = Topology.new().create()
-    try:
-        yield t
-    finally:
-        t.destroy()
-        cleanup_stale()
 
 
 def csv_trace(tmp_path: Path, rows: list[tuple[float, float]], name: str = "t.csv") -> Path:

@@ -70,7 +70,7 @@ def test_fusion_adds_observations_for_unlinked_keypoints() -> None:
     mp = Map()
     T0, T1 = np.eye(4), se3_exp(np.array([0.1, 0.0, 0.0, 0.0, 0.01, 0.0]))
     _keyframe(mp, 0, T0, P, desc, rng)
-    kf1, idx1 = _keyframe(mp, 1, T1, P, desc, rng, create=False)   # keypoints, no points
+    _, idx1 = _keyframe(mp, 1, T1, P, desc, rng, create=False)   # keypoints, no points
     st = fuse_keyframe(mp, 1, CAM, targets=[0])
     assert st.merged == 0 and st.added >= 0.9 * len(idx1)
     assert mp.covisibility(1)[0] == st.added
