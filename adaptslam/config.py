@@ -53,6 +53,7 @@ class SelectionConfig:
     l_f_inertial: int = 10           # |K_fixed| bound, VI-SLAM
     reuse: Literal["exact", "approx", "off"] = "exact"   # Alg. 3 variant
     bruteforce_max_combinations: int = 2_000_000
+    bruteforce_restrict: bool = True   # Problem 1 over the candidates nearest k within the cap
     seed: int = 0                    # seed of the Random policy
 
 

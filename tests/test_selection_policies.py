@@ -219,9 +219,29 @@ def test_bad_input_raises_clear_errors() -> None:
         get_policy("nope", SelectionConfig())
 
 
+@pytest.mark.parametrize("cap", [100, 400])
+def test_bruteforce_restricts_to_the_nearest_keyframes_within_the_cap(cap: int) -> None:
+    g = random_graph(12, 4)
+    full = get_policy("bruteforce", SelectionConfig(bruteforce_max_combinations=10**7))
+    whole = full.select_local(g, 11, list(range(2, 11)), [0, 1], 4, 1)
+    small = get_policy("bruteforce", SelectionConfig(bruteforce_max_combinations=cap))
+    sel = small.select_local(g, 11, list(range(2, 11)), [0, 1], 4, 1)
+    assert whole.stats["n_combinations"] > cap >= sel.stats["n_combinations"] > 0
+    assert (sel.stats["searched"] < sel.stats["component"] == 9
+            or len(sel.stats["searched_anchor_ids"]) < len(whole.stats["searched_anchor_ids"]))
+    ids, anchors = sel.stats["searched_ids"], sel.stats["searched_anchor_ids"]
+    ref = full.select_local(g, 11, ids, anchors, 4, 1) if anchors else None
+    if ref is not None:                    # exact on the searched set
+        assert (sel.local, sel.fixed) == (ref.local, ref.fixed)
+    else:                                  # no anchor searched: Problem 3 on the candidates
+        p3 = full.select_local(g, 11, ids, [], 4, 1)
+        assert sel.local == p3.local and sel.fixed == []
+
+
 def test_bruteforce_refuses_with_the_count() -> None:
     g = random_graph(12, 4)
-    pol = get_policy("bruteforce", SelectionConfig(bruteforce_max_combinations=100))
+    pol = get_policy("bruteforce", SelectionConfig(bruteforce_max_combinations=100,
+                                                   bruteforce_restrict=False))
     with pytest.raises(TooManyCombinationsError, match=r"needs \d+ combinations.*100"):
         pol.select_local(g, 11, list(range(2, 11)), [0, 1], 4, 1)
     with pytest.raises(ValueError, match=r"2\^\d+ subsets"):

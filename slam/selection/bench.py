@@ -55,6 +55,7 @@ class _Cfg:
     def __init__(self, **kw: Any) -> None:
         self.H, self.l_thr, self.reuse, self.seed = 5, 30, "exact", 0
         self.bruteforce_max_combinations = 2_000_000
+        self.bruteforce_restrict = False       # timings of the full search (or "refused")
         self.__dict__.update(kw)
 
 

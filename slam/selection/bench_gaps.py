@@ -218,6 +218,7 @@ class _cfg:  # noqa: N801 - minimal SelectionConfig stand-in
     def __init__(self, cap: int) -> None:
         self.H, self.l_thr, self.reuse, self.seed = 5, 30, "exact", 0
         self.bruteforce_max_combinations = cap
+        self.bruteforce_restrict = False       # the reference optimum: exact or refused
 
 
 def upload_bench(full: PoseGraph, ids: list[int], repeats: int, timer: Any,

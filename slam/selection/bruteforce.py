@@ -13,11 +13,19 @@ the ORB-SLAM3 covisible fixed rule (base.py).
 Upload (Problem 2): every subset of the reachable candidates (see adaptslam.upload_problem),
 the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins.
 
-The search refuses (ValueError stating the count) when the number of combinations exceeds
-`cfg.bruteforce_max_combinations` (for Problem 1 the count is exact: each K_loc only
-enumerates the anchors adjacent to it). Evaluation is batched: Cholesky of stacks of
-matrices; Problem 1's joint enumeration runs compiled (kernels.bf_joint_block) when numba is
-importable, in the same order (first strict maximum wins).
+Problem 1 searches the keyframes nearest k (candidates and anchors; hop distance in the pose
+graph, then edge weight to k, then newest): the largest such set whose combination count
+stays within `cfg.bruteforce_max_combinations`
+(all of k's component when it fits; `stats` reports "component" and "searched"). With dense
+covisibility the component holds every keyframe — C(150, 10) ≈ 1e15 subsets — which no
+exhaustive search affords per keyframe; the paper's BruteForce (863 ms per keyframe, Table I)
+cannot have searched more either. It is exact on the searched set. With
+`cfg.bruteforce_restrict = False` (and for Problem 2) the search refuses (ValueError stating
+the count) when the number of combinations exceeds `cfg.bruteforce_max_combinations` (for
+Problem 1 the count is exact: each K_loc only enumerates the anchors adjacent to it).
+Evaluation is batched: Cholesky of stacks of matrices; Problem 1's joint enumeration runs
+compiled (kernels.bf_joint_block) when numba is importable, in the same order (first strict
+maximum wins).
 """
 
 from __future__ import annotations
@@ -83,14 +91,37 @@ def _chunks(it: Iterator[tuple[int, ...]], n: int, dim: int | None = None
         yield np.array(block, dtype=int).reshape(len(block), n)
 
 
+def nearest_first(graph: PoseGraph, new_kf: int, comp: Sequence[int],
+                  pool: Sequence[int]) -> list[int]:
+    """comp ordered by hop distance from new_kf in the graph induced on comp ∪ pool ∪
+    {new_kf}, then by larger edge weight to new_kf, then newest first."""
+    allowed = set(comp) | set(pool) | {new_kf}
+    hops = {new_kf: 0}
+    frontier = [new_kf]
+    while frontier:
+        nxt = []
+        for a in frontier:
+            for b in graph.neighbors(a):
+                if b in allowed and b not in hops:
+                    hops[b] = hops[a] + 1
+                    nxt.append(b)
+        frontier = nxt
+    w_k = graph.neighbors(new_kf)
+    return sorted(comp, key=lambda c: (hops.get(c, len(allowed)), -w_k.get(c, 0.0),
+                                       -graph.order(c)))
+
+
 class Policy:
-    """Exhaustive search with a combination cap."""
+    """Exhaustive search with a combination cap (see module doc)."""
 
     name = "bruteforce"
 
     def __init__(self, cfg: Any) -> None:
         self.max_combinations = int(cfg.bruteforce_max_combinations)
         self.compiled = True      # Problem 1 enumeration in kernels.bf_joint_block if importable
+        # Problem 1: search the candidates nearest k, as many as the cap allows (False:
+        # the whole component or refuse)
+        self.restrict = bool(getattr(cfg, "bruteforce_restrict", True))
 
     def _check(self, count: int, what: str) -> None:
         if count > self.max_combinations:
@@ -101,14 +132,38 @@ class Policy:
     def select_local(self, graph: PoseGraph, new_kf: int, candidates: Sequence[int],
                      anchor_pool: Sequence[int], l_loc: int, l_f: int) -> LocalSelection:
         cands, pool = validate_local(graph, new_kf, candidates, anchor_pool, l_loc, l_f)
-        comp = local_component(graph, new_kf, cands, pool if l_f > 0 else ())
-        n = min(l_loc, len(comp))
+        full = local_component(graph, new_kf, cands, pool if l_f > 0 else ())
         pool_set = set(pool)
-        rel = sorted({nb for c in comp for nb in graph.neighbors(c) if nb in pool_set},
-                     key=graph.order)
-        nf = min(l_f, len(rel))
-        joint = bool(pool) and nf > 0
-        sizes = range(n, -1, -1) if joint else [n]
+
+        def search_set(size: int) -> tuple[list[int], list[int], int, int, bool, range | list,
+                                           int]:
+            """(K_loc candidates, adjacent anchors, n, nf, joint, sizes, count bound) of the
+            `size` keyframes nearest k."""
+            near = set(ranked[:size])
+            comp = [c for c in full if c in near]
+            rel = sorted({nb for c in comp for nb in graph.neighbors(c)
+                          if nb in pool_set and nb in near}, key=graph.order)
+            n = min(l_loc, len(comp))
+            nf = min(l_f, len(rel))
+            joint = bool(pool) and nf > 0
+            sizes = range(n, -1, -1) if joint else [n]
+            bound = sum(math.comb(len(comp), r) for r in sizes) * (
+                math.comb(len(rel), nf) if joint else 1)
+            return comp, rel, n, nf, joint, sizes, bound
+
+        adjacent = {nb for c in full for nb in graph.neighbors(c) if nb in pool_set}
+        ranked = nearest_first(graph, new_kf, [*full, *sorted(adjacent)], pool)
+        size = len(ranked)
+        if self.restrict and search_set(size)[-1] > self.max_combinations:
+            lo, hi = 0, size              # largest prefix whose bound fits (monotone in size)
+            while lo < hi:
+                mid = (lo + hi + 1) // 2
+                if search_set(mid)[-1] <= self.max_combinations:
+                    lo = mid
+                else:
+                    hi = mid - 1
+            size = lo
+        comp, rel, n, nf, joint, sizes, _ = search_set(size)
         n_loc = sum(math.comb(len(comp), r) for r in sizes)
         n_fix = math.comb(len(rel), nf) if joint else 1
         W = graph.weight_matrix(comp)
@@ -163,7 +218,8 @@ class Policy:
                     best_ld = float(lds_f[i])
                     best_loc, best_fix = tuple(row), tuple(rel[j] for j in combos[i])
         k_loc = [comp[i] for i in best_loc]
-        stats = {"n_combinations": count}
+        stats = {"n_combinations": count, "component": len(full), "searched": len(comp),
+                 "searched_ids": list(comp), "searched_anchor_ids": list(rel)}
         if not pool:
             fixed = covisible_fixed(graph, [new_kf, *k_loc], None, l_f)
             return finish_local(graph, new_kf, k_loc, fixed, FIXED_RULE_ORBSLAM3, stats)
