@@ -156,7 +156,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                          anchor_pool=lambda: sorted(anchors), on_done=on_lm,
                          imu_edges=inertial,
                          ba_process=run.local_mapping_thread and run.local_ba_process,
-                         fusion=run.point_fusion)
+                         fusion=run.point_fusion,
+                         candidate_rule=cfg.selection.local_candidates)
     if run.local_mapping_thread:
         mapper.start()
     imu: ImuFrontend | None = None

@@ -72,7 +72,8 @@ class LocalMapper:
                  anchor_pool: Callable[[], Sequence[int]] | None = None,
                  on_done: Callable[[LocalMapStats], None] | None = None,
                  imu_edges: bool | None = None, ba_process: bool = False,
-                 interrupt: bool = True, fusion: bool = True) -> None:
+                 interrupt: bool = True, fusion: bool = True,
+                 candidate_rule: str = "covisible") -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -99,6 +100,9 @@ class LocalMapper:
         self.n_skipped = 0
         self.n_rejected = 0               # solved BAs not applied (stale / diverged)
         self.fusion = fusion              # map-point fusion with the neighbours (point_fusion)
+        if candidate_rule not in ("covisible", "all"):
+            raise ValueError(f"candidate_rule must be 'covisible' or 'all', got {candidate_rule!r}")
+        self.candidate_rule = candidate_rule   # K_loc candidates (see _candidates)
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -205,12 +209,7 @@ class LocalMapper:
             self.n_skipped += 1
             return st
         with self.graph_lock:
-            anchors = [a for a in self.anchor_pool() if a in self.graph and a != kf_id]
-            aset = set(anchors)
-            comp = self.graph.component([kf_id], self.graph.ids())
-            candidates = [k for k in self.graph.ids() if k != kf_id and k not in aset
-                          and k in comp]
-            anchors = [a for a in anchors if a in comp]
+            candidates, anchors = self._candidates(kf_id)
             sel = self.policy.select_local(self.graph, kf_id, candidates, anchors,
                                            self.l_loc, self.l_f)
         t2 = time.perf_counter()
@@ -231,6 +230,27 @@ class LocalMapper:
             self.n_rejected += 1
             log.warning("local BA on keyframe %s not applied: %s", kf_id, st.ba.extra["rejected"])
         return st
+
+    def _candidates(self, kf_id: int) -> tuple[list[int], list[int]]:
+        """(K_loc candidates, anchor pool) for keyframe kf_id (under graph_lock).
+
+        "covisible" (default): the candidates are k's neighbours in the pose graph
+        (covisibility ≥ min_covis_weight, IMU edge) — ORB-SLAM3's local window, which is also
+        the candidate set of the authors' implementation (Optimizer.cc, LocalMapSize=10) —
+        and the anchor pool is K_g,user minus those. "all": every keyframe of k's component
+        not in K_g,user (the earliest reading of the paper; with a fast edge every keyframe
+        older than one map version is in K_g,user and K_loc has almost nothing to pick)."""
+        pool = [a for a in self.anchor_pool() if a in self.graph and a != kf_id]
+        if self.candidate_rule == "covisible":
+            nbs = self.graph.neighbors(kf_id)
+            candidates = [k for k in self.graph.ids() if k in nbs]
+            cset = set(candidates)
+            return candidates, [a for a in pool if a not in cset]
+        aset = set(pool)
+        comp = self.graph.component([kf_id], self.graph.ids())
+        candidates = [k for k in self.graph.ids() if k != kf_id and k not in aset
+                      and k in comp]
+        return candidates, [a for a in pool if a in comp]
 
     def _ba_in_worker(self, local: list[int], fixed: list[int]) -> BAResult:
         """Local BA: extract here, solve in the worker process, apply here."""
