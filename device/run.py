@@ -264,11 +264,12 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             tel.emit("kf_event", seq_t, {"kf_id": kf.id, "event": "created"})
         if edge_link is not None:
             edge_link.tick(seq_t)
-            for kf_id, T_w_c in edge_link.poll_map():
-                if kf_id in mp.keyframes:
-                    mp.set_pose(kf_id, T_w_c)
-                    anchors.add(int(kf_id))
-                    tel.emit("kf_event", seq_t, {"kf_id": int(kf_id), "event": "on_device"})
+            merged = {int(k): T for k, T in edge_link.poll_map() if k in mp.keyframes}
+            if merged:      # poses, newer keyframes and points move together (loop correction)
+                mp.apply_corrections(merged)
+            for kf_id in merged:
+                anchors.add(kf_id)
+                tel.emit("kf_event", seq_t, {"kf_id": kf_id, "event": "on_device"})
     mapper.stop()
     wall = time.perf_counter() - t_start
     # trajectory: re-anchor frame poses on the final keyframe poses

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from slam.camera import se3_inv
+
 
 @dataclass
 class KeyFrame:
@@ -231,6 +233,48 @@ class Map:
             self._pos[:n] = self._pos[:n] @ T_new_old[:3, :3].T + T_new_old[:3, 3]
             self.version += 1
             self.world_version += 1
+
+    def apply_corrections(self, poses: dict[int, np.ndarray], world_m: float = 0.02,
+                          world_rad: float = 0.01) -> int:
+        """Merge optimised keyframe poses (T_w_c, e.g. the edge's map after a loop closure)
+        consistently, as ORB-SLAM's loop correction does: each listed keyframe takes its new
+        pose; keyframes newer than the newest listed one (not optimised there yet) move with
+        that one's correction C = T_new · T_old⁻¹; every map point moves with the correction
+        of the keyframe that created it (if that keyframe moved). A correction above world_m
+        / world_rad bumps `world_version`, so a local BA built on the old map is discarded.
+        Returns how many keyframes moved."""
+        with self.lock:
+            corr: dict[int, np.ndarray] = {}
+            for k, T in poses.items():
+                kf = self.keyframes.get(int(k))
+                if kf is not None:
+                    corr[int(k)] = np.asarray(T, np.float64) @ se3_inv(kf.T_w_c)
+            if not corr:
+                return 0
+            newest = max(corr)
+            for k in self.keyframes:
+                if k > newest and k not in corr:
+                    corr[k] = corr[newest]
+            big = False
+            for k, C in corr.items():
+                kf = self.keyframes[k]
+                T_new = np.asarray(poses[k], np.float64) if k in poses else C @ kf.T_w_c
+                kf.T_w_c = T_new.copy()
+                if kf.velocity_w is not None:
+                    kf.velocity_w = C[:3, :3] @ kf.velocity_w
+                ang = np.arccos(np.clip((np.trace(C[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+                big = big or np.linalg.norm(C[:3, 3]) > world_m or ang > world_rad
+            n = self._n
+            ref = self._first_kf[:n]
+            valid = self._valid[:n]
+            for k, C in corr.items():
+                m = valid & (ref == k)
+                if m.any():
+                    self._pos[:n][m] = self._pos[:n][m] @ C[:3, :3].T + C[:3, 3]
+            self.version += 1
+            if big:
+                self.world_version += 1
+            return len(corr)
 
     def covisibility(self, kf_id: int) -> dict[int, int]:
         """Other keyframe id → number of map points shared with kf_id."""
