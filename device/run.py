@@ -125,6 +125,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     ex = OrbExtractor(run.n_features, orb.scale_factor, orb.n_levels, orb.ini_th_fast,
                       orb.min_th_fast)
     mp = Map(orb.scale_factor, orb.n_levels)
+    if edge_link is not None and hasattr(edge_link, "attach_pose_lock"):
+        edge_link.attach_pose_lock(mp.lock)     # uploads read poses in one map state
     tracker = Tracker(cam, ex, mp, TrackerConfig(camera_rate_hz=seq.calib.camera_rate_hz),
                       inertial=inertial)
     graph = PoseGraph(cfg.selection.imu_weight, cfg.selection.min_covis_weight)

@@ -24,12 +24,17 @@ wall seconds, and D uses that.
                       per window is sent as a probe.
 The budget is a token bucket (unused budget carries over, capped at D + the largest message)
 and nothing is sent while more than one window of bytes is still queued at the sender. The
-upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`); d = the exact
-encoded message size. Sent-but-unacked keyframes are excluded; without an ack within
+upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`); d = the
+encoded message size (its reference poses as of registration; the tokens are charged the bytes
+actually sent). Sent-but-unacked keyframes are excluded; without an ack within
 `retx_s` they become candidates again (the edge dedupes by id, so a resend is never applied
-twice). Acked ids form K_g,edge. Map downlinks newer than the merged version are merged (poses
-→ K_g,user, anchor candidates) and acked with a MapAck, which is also sent every window as a
-heartbeat so a restarted edge resends what the device lacks.
+twice). Acked ids form K_g,edge. A message carries, besides the keyframe's pose, the
+device's current poses of the sent keyframes the edge will link it to (`_ref_ids`; schema v3),
+read together under the device map's lock (`attach_pose_lock`): the edge's between-factors
+then stay right although merging the edge's map moves the device's world frame.
+Map downlinks newer than the merged version are merged (poses → K_g,user, anchor candidates)
+and acked with a MapAck, which is also sent every window as a heartbeat so a restarted edge
+resends what the device lacks.
 """
 
 from __future__ import annotations
@@ -121,18 +126,26 @@ def imu_delta_of(kf: Any) -> ImuDelta | None:
 
 
 def keyframe_message(kf: Any, covis: Mapping[int, int], cam: CameraInfo, device_id: str,
-                     imu: ImuDelta | bool | None = True) -> KeyframeUpload:
+                     imu: ImuDelta | bool | None = True,
+                     refs: Mapping[int, np.ndarray] | None = None) -> KeyframeUpload:
     """KeyframeUpload for a slam.map.KeyFrame (current pose, covisibility); imu: an ImuDelta,
-    None for none, True = the keyframe's own preintegration (to the previous device keyframe)."""
+    None for none, True = the keyframe's own preintegration (to the previous device keyframe);
+    refs: {keyframe id: the device's T_w_c of it, read together with kf.T_w_c} (schema v3
+    reference poses; None: not sent)."""
     cov = np.array(sorted((int(a), int(w)) for a, w in covis.items() if w > 0),
                    np.int64).reshape(-1, 2)
+    ref_ids = ref_T = None
+    if refs is not None:
+        ids = sorted(int(k) for k in refs if int(k) != int(kf.id))
+        ref_ids = np.array(ids, np.int64)
+        ref_T = np.array([np.asarray(refs[k], np.float64) for k in ids]).reshape(-1, 4, 4)
     return KeyframeUpload(
         device_id=device_id, kf_id=int(kf.id), t_ns=int(kf.t_ns),
-        T_w_c=np.asarray(kf.T_w_c, np.float64), keypoints=np.asarray(kf.keypoints, np.float32),
+        T_w_c=np.array(kf.T_w_c, np.float64), keypoints=np.asarray(kf.keypoints, np.float32),
         descriptors=np.asarray(kf.descriptors, np.uint8), depth=np.asarray(kf.depth, np.float32),
         covis=cov, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, baseline_m=cam.baseline_m,
         width=cam.width, height=cam.height, imu=imu_delta_of(kf) if imu is True else imu or None,
-        imu_cal=cam.imu)
+        imu_cal=cam.imu, ref_ids=ref_ids, ref_T=ref_T)
 
 
 @dataclass
@@ -166,7 +179,8 @@ class Uploader:
                  inertial: bool = False, telemetry: TelemetrySink | None = None,
                  clock: Callable[[], float] | None = None, retx_s: float | None = None,
                  ewma_alpha: float = 0.25, time_scale: float = 1.0,
-                 kf_fraction: float | None = None):
+                 kf_fraction: float | None = None, n_refs: int = 8,
+                 pose_lock: Any = None):
         from slam.uncertainty import PoseGraph
 
         if budget not in ("oracle", "estimated"):
@@ -206,6 +220,9 @@ class Uploader:
         self._sizes: dict[int, int] = {}
         self._imu: dict[int, ImuDelta] = {}
         self._ever_sent: set[int] = set()
+        self._removed: set[int] = set()                    # culled on the device
+        self.n_refs = int(n_refs)
+        self._pose_lock: Any = pose_lock if pose_lock is not None else threading.RLock()
         self.acked: set[int] = set()                       # K_g,edge
         self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
         self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
@@ -221,6 +238,36 @@ class Uploader:
         self.ep.subscribe(keys.map_down(self.dev), self._on_message)
 
     # ---------------------------------------------------------------- device → uploader
+    def attach_pose_lock(self, lock: Any) -> None:
+        """Read keyframe poses for a message under `lock` (the device map's, slam.map.Map.lock),
+        so T_w_c and the reference poses come from one state of the map."""
+        self._pose_lock = lock
+
+    def _ref_ids(self, kid: int, sent: set[int]) -> list[int]:
+        """Keyframes whose current pose goes with kid's message (schema v3 reference poses):
+        the `n_refs` strongest covisible sent keyframes and the nearest earlier sent one (none
+        earlier: the first) — the edge links kid to keyframes among these
+        (slam.global_pose_graph.link_choice)."""
+        cv = self._covis.get(kid, {})
+        pool = [k for k in sent if k != kid and k in self._kfs and k not in self._removed]
+        strong = sorted((k for k in pool if cv.get(k, 0) > 0), key=lambda k: (-cv[k], k))
+        ids = set(strong[:self.n_refs])
+        earlier = [k for k in pool if k < kid]
+        if earlier:
+            ids.add(max(earlier))
+        elif pool:
+            ids.add(min(pool))
+        return sorted(ids)
+
+    def _message(self, kid: int, sent: set[int],
+                 imu: ImuDelta | bool | None = True) -> KeyframeUpload:
+        """kid's upload with its reference poses, all poses read under the pose lock."""
+        with self._pose_lock:
+            refs = {k: np.array(self._kfs[k].T_w_c, np.float64)
+                    for k in self._ref_ids(kid, sent)}
+            return keyframe_message(self._kfs[kid], self._covis[kid], self.cam, self.dev, imu,
+                                    refs)
+
     def now(self) -> float:
         """The clock for ack timing and resend timeouts (the link's time, or wall time)."""
         return self._clock()
@@ -240,7 +287,8 @@ class Uploader:
             delta = imu_delta_of(kf)
             if delta is not None:
                 self._imu[kid] = delta
-            self._sizes[kid] = len(encode(keyframe_message(kf, cv, self.cam, self.dev)))
+            # size with the reference poses it would carry now (the sent set grows a little)
+            self._sizes[kid] = len(encode(self._message(kid, self.acked | set(self.in_flight))))
             self._created_bytes += self._sizes[kid]
 
     def on_covisibility(self, rows: Mapping[int, Mapping[int, int]]) -> None:
@@ -256,13 +304,14 @@ class Uploader:
                 if kid in self.graph:
                     self.graph.set_covisibility_row(kid, cv)
                 if kid not in self.acked:
-                    size = len(encode(keyframe_message(self._kfs[kid], cv, self.cam, self.dev)))
+                    size = len(encode(self._message(kid, self.acked | set(self.in_flight))))
                     self._created_bytes += size - self._sizes.get(kid, size)
                     self._sizes[kid] = size
 
     def on_keyframe_removed(self, kf_id: int) -> None:
         """The device culled a keyframe: it is no longer a candidate (graph node removed)."""
         with self._lock:
+            self._removed.add(int(kf_id))     # its pose no longer follows the device's map
             if kf_id in self._kfs and kf_id not in self.acked and kf_id not in self.in_flight:
                 self._kfs.pop(kf_id)
                 self._sizes.pop(kf_id, None)
@@ -326,8 +375,8 @@ class Uploader:
                 sent_ids = set(self.acked) | set(self.in_flight)
                 for c in sorted(chosen):
                     kf = self._kfs[c]
-                    data = encode(keyframe_message(kf, self._covis[c], self.cam, self.dev,
-                                                   self._imu_to_uploaded(c, sent_ids)))
+                    data = encode(self._message(c, sent_ids,
+                                                self._imu_to_uploaded(c, sent_ids)))
                     if not self.ep.send(keys.kf_up(self.dev), data):
                         self.stats.queue_full += 1
                         break

@@ -3,7 +3,9 @@
 Graph: GlobalPoseGraph (camera poses, visual factors) for a stereo device; VIPoseGraph (body
 poses + IMU factors, edge.vi_graph) when the device's first keyframe carries an ImuCalib
 (stereo-inertial). IMU deltas the map cannot use (no calibration, or a calibration differing
-from the first one) are counted in `imu_ignored`.
+from the first one) are counted in `imu_ignored`. Device-derived between-factors use the
+relative poses of one upload (its reference poses, schema v3; see slam.global_pose_graph), not
+poses stored from different uploads, which may be in different device world frames.
 
 A map version is a numbered set of keyframe pose changes: `new_version()` compares the current
 optimised poses with what the last version published and records every keyframe that is new or
@@ -85,10 +87,15 @@ class DeviceMap:
     def insert(self, kf: KeyframeUpload, detect: bool = True) -> list[LoopCandidate]:
         """Add a (new) keyframe; returns verified loops found for it (already added)."""
         covis = {int(a): int(w) for a, w in kf.covis.tolist()}
+        rel = self._relative_poses(kf)
         # keyframes may arrive out of temporal order: links that earlier arrivals declared to
         # this (then absent) keyframe are added now
         for other, w in self._wanted.pop(kf.kf_id, {}).items():
             covis[other] = max(covis.get(other, 0), w)
+            if rel is not None and other not in rel:   # the earlier arrival's view of kf
+                T_w_k = self.kfs[other].ref_poses().get(kf.kf_id)
+                if T_w_k is not None:
+                    rel[other] = np.linalg.inv(self.kfs[other].T_w_c) @ T_w_k
         for other, w in covis.items():
             if other not in self.kfs and other != kf.kf_id:
                 self._wanted.setdefault(other, {})[kf.kf_id] = w
@@ -97,10 +104,10 @@ class DeviceMap:
             self.graph = VIPoseGraph(kf.imu_cal)
         g = self.graph
         if isinstance(g, VIPoseGraph) and (kf.imu_cal is None or g.calib.matches(kf.imu_cal)):
-            g.add_keyframe(kf.kf_id, kf.T_w_c, covis, imu=kf.imu, t_ns=kf.t_ns)
+            g.add_keyframe(kf.kf_id, kf.T_w_c, covis, imu=kf.imu, t_ns=kf.t_ns, rel=rel)
         else:
             self.imu_ignored += kf.imu is not None
-            g.add_keyframe(kf.kf_id, kf.T_w_c, covis)
+            g.add_keyframe(kf.kf_id, kf.T_w_c, covis, rel=rel)
         found: list[LoopCandidate] = []
         if detect and self.p.detect_loops:
             recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
@@ -114,6 +121,14 @@ class DeviceMap:
                 self.add_loop(lc.cand_id, lc.query_id, lc.T_cand_query)
         self.detector.add(kf.kf_id, kf.descriptors)
         return found
+
+    @staticmethod
+    def _relative_poses(kf: KeyframeUpload) -> dict[int, np.ndarray] | None:
+        """{r: T_r_kf} from the upload's reference poses (one instant of the device's map,
+        frame-independent); None for an upload without them (v1/v2: stored poses are used)."""
+        if kf.ref_ids is None:
+            return None
+        return {r: np.linalg.inv(T_w_r) @ kf.T_w_c for r, T_w_r in kf.ref_poses().items()}
 
     def _accept_consistent(self, lc: LoopCandidate, est: dict[int, np.ndarray]
                            ) -> list[LoopCandidate]:

@@ -28,6 +28,10 @@ Per IMU delta i→k (wire.schemas.ImuDelta: ΔR, Δv, Δp, Δt, linearisation bi
   (σ `bias_prior_acc` m/s², `bias_prior_gyro` rad/s). No velocity prior is needed:
   p_k − p_i − v_i Δt − ½ g Δt² = R_i Δp fixes v_i from the poses.
 
+Between-factors use the device's relative poses read at one instant (`rel`, see
+GlobalPoseGraph: the device's world frame moves when it merges the edge's map), moved to the
+body frame as above.
+
 Difference to GlobalPoseGraph: its fallback link to the nearest earlier keyframe (the device's
 own relative pose at full weight, added even with no shared map point) is left out when an IMU
 factor from an earlier keyframe ends at the new one — across a covisibility gap the edge relies
@@ -46,10 +50,12 @@ is numerically singular ("cov").
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
 
+from slam.global_pose_graph import link_choice
 from wire.imu import GTSAM_TO_PHI_V_P
 from wire.schemas import ImuCalib, ImuDelta
 
@@ -142,6 +148,7 @@ class VIPoseGraph:
         self.imu_rejected: dict[str, int] = defaultdict(int)
         self.n_loops = 0
         self.n_factors = 0
+        self.n_stale_links = 0
 
     # ---------------------------------------------------------------- GlobalPoseGraph API
     def __contains__(self, kf_id: object) -> bool:
@@ -156,9 +163,12 @@ class VIPoseGraph:
 
     def add_keyframe(self, kf_id: int, T_w_c_device: np.ndarray,
                      covis: dict[int, int] | None = None, imu: ImuDelta | None = None,
-                     t_ns: int | None = None) -> None:
+                     t_ns: int | None = None,
+                     rel: dict[int, np.ndarray] | None = None) -> None:
         """Add a keyframe: device pose T_w_c, covisibility {other id: points}, its IMU delta
-        from `imu.prev_kf_id` (None: none) and its timestamp (ns; needed with any delta)."""
+        from `imu.prev_kf_id` (None: none), its timestamp (ns; needed with any delta) and the
+        device's relative camera poses rel = {other id: T_c_other_c_this} read at one instant
+        (GlobalPoseGraph.add_keyframe; None: from the stored device poses)."""
         if kf_id in self._device_T:
             return
         T = np.asarray(T_w_c_device, np.float64) @ self.T_c_b
@@ -179,34 +189,31 @@ class VIPoseGraph:
         imu_now = [e for e in imu_now if self._accept(*e)]
         # a bridge from this keyframe has come: the later keyframe's stand-in link goes
         self._drop.update(k for _, k, _ in imu_now if k != kf_id)
-        links: dict[int, float] = {}
-        for other, w in sorted((covis or {}).items(), key=lambda x: -x[1]):
-            if other in self._device_T and w > 0 and len(links) < self.max_links:
-                links[int(other)] = float(w)
-        fallback = None
-        if not any(k == kf_id for _, k, _ in imu_now):   # GlobalPoseGraph's fallback link
-            earlier = [k for k in self._device_T if k < kf_id]
-            if earlier:
-                fallback = (max(earlier), float(self.covis_ref))
-            elif self._device_T:
-                fallback = (min(self._device_T), float(self.covis_ref) / 4)
-            if fallback is not None and fallback[0] in links:
-                fallback = None
-        if fallback is not None:
-            links[fallback[0]] = fallback[1]
+        # GlobalPoseGraph's fallback link only when no IMU factor ends here
+        ends_here = any(k == kf_id for _, k, _ in imu_now)
+        links, added, stale = link_choice(kf_id, list(self._device_T), covis or {}, rel,
+                                          self.max_links, self.covis_ref, not ends_here)
+        self.n_stale_links += stale
+        fallback = (added, links[added]) if added is not None else None
+
+        def rel_pose(other: int) -> np.ndarray:   # T_b_other_b_this
+            if rel is not None and other in rel:
+                return self.T_b_c @ np.asarray(rel[other], np.float64) @ self.T_c_b
+            return np.linalg.inv(self._device_T[other]) @ T
+
         if not self._device_T:
             self._add(gtsam.PriorFactorPose3(kf_id, gtsam.Pose3(T),
                                              _cov_noise(self._Ad, 1e-4, 1e-4)))
             init = T
         elif links:
             ref = max(links, key=lambda k: links[k])
-            init = self._est[ref] @ np.linalg.inv(self._device_T[ref]) @ T
+            init = self._est[ref] @ rel_pose(ref)
         elif imu_now:
-            init = self._imu_init(kf_id, T, imu_now[0])
+            init = self._imu_init(kf_id, T, imu_now[0], rel_pose)
         else:
             init = T
         for other, w in links.items():
-            T_o_k = np.linalg.inv(self._device_T[other]) @ T
+            T_o_k = rel_pose(other)
             s = float(np.sqrt(self.covis_ref / min(max(w, 1.0), self.covis_ref)))
             stand_in = awaiting and fallback is not None and other == fallback[0]
             self._add(gtsam.BetweenFactorPose3(
@@ -317,12 +324,14 @@ class VIPoseGraph:
         self._intervals.append((ti, tk))   # type: ignore[arg-type]
         return True
 
-    def _imu_init(self, kf_id: int, T_b: np.ndarray, e: tuple[int, int, ImuDelta]) -> np.ndarray:
+    def _imu_init(self, kf_id: int, T_b: np.ndarray, e: tuple[int, int, ImuDelta],
+                  rel_pose: Callable[[int], np.ndarray]) -> np.ndarray:
         """Initial T_w_b of a keyframe linked only by IMU: the IMU prediction when the other
-        end has a velocity estimate, else the device's relative pose to it."""
+        end has a velocity estimate, else the device's relative pose to it (rel_pose:
+        T_b_other_b_this)."""
         i, k, d = e
         other = i if k == kf_id else k
-        rel = self._est[other] @ np.linalg.inv(self._device_T[other]) @ T_b
+        rel = self._est[other] @ rel_pose(other)
         if k != kf_id or i not in self._vel:
             return rel
         pim = preintegration_of(d, self.g)

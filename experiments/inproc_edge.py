@@ -66,6 +66,10 @@ class InProcEdgeLink:
                    device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry,
                    kf_fraction=cfg.upload.kf_fraction)
 
+    def attach_pose_lock(self, lock: Any) -> None:
+        """See device.uploader.Uploader.attach_pose_lock."""
+        self.uploader.attach_pose_lock(lock)
+
     def on_keyframe(self, kf: Any, covis: Any = None) -> None:
         """See device.uploader.Uploader.on_keyframe."""
         self.uploader.on_keyframe(kf, covis)

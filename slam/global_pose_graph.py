@@ -5,7 +5,13 @@ Variables: one Pose3 per keyframe (T_w_c, world ← rectified left camera). Fact
 - odometry/covisibility BetweenFactorPose3 from the device's own estimates,
   T_a_b = T_w_a⁻¹ T_w_b, to each covisible keyframe already in the graph (weight w = shared map
   points: σ scaled by sqrt(w_ref / min(w, w_ref)), i.e. weakly covisible pairs count less)
-  and to the nearest earlier keyframe;
+  and to the nearest earlier keyframe. T_a_b comes from the device's poses of a and b read at
+  one instant (`rel`, from the upload's reference poses): the device's world frame moves
+  between uploads (it merges the edge's map like a loop correction), so T_w_a stored from a's
+  own earlier upload combined with T_w_b from b's would be off by that move — a distortion the
+  device would merge back (positive feedback). With `rel` given, links go only to keyframes
+  it covers; one from stored poses is used only when none does (`n_stale_links`). Without
+  `rel` (v1/v2 uploads) every link uses the stored poses, as before;
 - loop BetweenFactorPose3 from PnP verification (σ 0.005 rad / 1 cm: a verified PnP with tens
   of inliers is more precise than a chain of odometry links), Huber kernel k = 3;
 - a weak prior (σ 10 m / 1 rad) on a keyframe that has no factor to the graph yet.
@@ -24,6 +30,41 @@ def _pose3(T: np.ndarray) -> gtsam.Pose3:
 
 def _sigmas(rot_rad: float, trans_m: float) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot_rad] * 3 + [trans_m] * 3))
+
+
+def link_choice(kf_id: int, present: list[int], covis: dict[int, int],
+                rel: dict[int, np.ndarray] | None, max_links: int, covis_ref: int,
+                fallback: bool = True) -> tuple[dict[int, float], int | None, bool]:
+    """Between-factor partners of a new keyframe: ({other id: weight}, the partner the
+    fallback rule added (None: none, or it was covisible anyway), whether that link has to use
+    stored poses). The `max_links` strongest covisible keyframes in
+    `present` (graph order), then — if `fallback` — the nearest earlier one (weight covis_ref;
+    none earlier: the first, covis_ref / 4). With `rel`, only keyframes in it qualify; when
+    that leaves no link at all, the fallback partner is chosen among all present keyframes
+    (the graph stays connected) and flagged stale."""
+    ok = [k for k in present if rel is None or k in rel]
+    okset = set(ok)
+    links: dict[int, float] = {}
+    for other, w in sorted(covis.items(), key=lambda x: -x[1]):
+        if other in okset and w > 0 and len(links) < max_links:
+            links[int(other)] = float(w)
+    if not fallback:
+        return links, None, False
+
+    def nearest(pool: list[int]) -> tuple[int, float] | None:
+        earlier = [k for k in pool if k < kf_id]
+        if earlier:
+            return max(earlier), float(covis_ref)
+        return (min(pool), float(covis_ref) / 4) if pool else None
+
+    near, stale = nearest(ok), False
+    if near is None and not links:
+        near = nearest(present)
+        stale = near is not None
+    if near is None or near[0] in links:
+        return links, None, False
+    links[near[0]] = near[1]
+    return links, near[0], stale
 
 
 class GlobalPoseGraph:
@@ -45,6 +86,7 @@ class GlobalPoseGraph:
         self._est: dict[int, np.ndarray] = {}
         self.n_loops = 0
         self.n_factors = 0
+        self.n_stale_links = 0     # links from stored poses although `rel` was given
 
     def __contains__(self, kf_id: object) -> bool:
         return kf_id in self._device_T
@@ -57,35 +99,36 @@ class GlobalPoseGraph:
         return list(self._device_T)
 
     def add_keyframe(self, kf_id: int, T_w_c_device: np.ndarray,
-                     covis: dict[int, int] | None = None) -> None:
-        """Add a keyframe with its device pose estimate and covisibility {other id: points}."""
+                     covis: dict[int, int] | None = None,
+                     rel: dict[int, np.ndarray] | None = None) -> None:
+        """Add a keyframe with its device pose estimate, covisibility {other id: points} and
+        the device's relative poses rel = {other id: T_other_this} (camera frames, read at one
+        instant; None: from the stored device poses)."""
         if kf_id in self._device_T:
             return
         T = np.asarray(T_w_c_device, np.float64)
-        links: dict[int, float] = {}
-        for other, w in sorted((covis or {}).items(), key=lambda x: -x[1]):
-            if other in self._device_T and w > 0 and len(links) < self.max_links:
-                links[int(other)] = float(w)
-        earlier = [k for k in self._device_T if k < kf_id]
-        if earlier:
-            nearest = max(earlier)
-            links.setdefault(nearest, float(self.covis_ref))
-        elif self._device_T:
-            links.setdefault(min(self._device_T), float(self.covis_ref) / 4)
+        links, _, stale = link_choice(kf_id, list(self._device_T), covis or {}, rel,
+                                      self.max_links, self.covis_ref)
+        self.n_stale_links += stale
+
+        def rel_pose(other: int) -> np.ndarray:
+            if rel is not None and other in rel:
+                return np.asarray(rel[other], np.float64)
+            return np.linalg.inv(self._device_T[other]) @ T
+
         if not self._device_T:
             self._new.add(gtsam.PriorFactorPose3(kf_id, _pose3(T), _sigmas(1e-4, 1e-4)))
             init = T
         elif links:
             ref = max(links, key=lambda k: links[k])
-            T_ref_k = np.linalg.inv(self._device_T[ref]) @ T
-            init = self._est.get(ref, self._device_T[ref]) @ T_ref_k
+            init = self._est.get(ref, self._device_T[ref]) @ rel_pose(ref)
         else:
             init = T
         for other, w in links.items():
-            T_o_k = np.linalg.inv(self._device_T[other]) @ T
             scale = float(np.sqrt(self.covis_ref / min(max(w, 1.0), self.covis_ref)))
             self._new.add(gtsam.BetweenFactorPose3(
-                other, kf_id, _pose3(T_o_k), _sigmas(self.odo[0] * scale, self.odo[1] * scale)))
+                other, kf_id, _pose3(rel_pose(other)),
+                _sigmas(self.odo[0] * scale, self.odo[1] * scale)))
             self.n_factors += 1
         if not links and self._device_T:
             self._new.add(gtsam.PriorFactorPose3(kf_id, _pose3(T), _sigmas(1.0, 10.0)))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import msgpack
 import numpy as np
@@ -130,6 +131,33 @@ def test_keyframe_validation_failures(mutate, what) -> None:
     mutate(o)
     with pytest.raises(WireError, match=what):
         decode(pack(o))
+
+
+def test_reference_poses_are_v3_and_validated() -> None:
+    rng = np.random.default_rng(3)
+    refs = np.stack([_pose(rng), _pose(rng)])
+    plain = make_kf(50)
+    kf = dataclasses.replace(plain, ref_ids=np.array([1, 3]), ref_T=refs)
+    assert _obj(plain)["v"] == 1 and _obj(kf)["v"] == 3
+    got = decode(encode(kf))
+    assert isinstance(got, KeyframeUpload) and got.ref_ids is not None
+    assert list(got.ref_ids) == [1, 3]
+    np.testing.assert_array_equal(got.ref_T, refs)
+    assert set(got.ref_poses()) == {1, 3} and decode(encode(plain)).ref_poses() == {}
+    for mutate, what in [
+            (lambda o: o.update(v=2), "unknown fields"),      # v1/v2 have no reference poses
+            (lambda o: o.pop("ref_T"), "go together"),
+            (lambda o: o.update(ref_ids=o["ref_ids"] | {"b": np.array([1, 7]).tobytes()}),
+             "keyframe itself"),
+            (lambda o: o.update(ref_ids=o["ref_ids"] | {"b": np.array([1, 1]).tobytes()}),
+             "repeated"),
+            (lambda o: o["ref_T"].update(s=[3, 3, 4]), "ref_T"),
+            (lambda o: o["ref_T"].update(b=(2 * refs[:, :3]).tobytes()), "ref_T"),
+    ]:
+        o = _obj(kf)
+        mutate(o)
+        with pytest.raises(WireError, match=what):
+            decode(pack(o))
 
 
 def test_unknown_version_is_its_own_error() -> None:

@@ -26,12 +26,22 @@ per-keyframe deltas when intermediate keyframes were not uploaded).
                 edge needs to turn `imu` into an IMU factor on body poses; sent with every
                 keyframe of a stereo-inertial device (a message is self-contained, as the
                 edge stores and replays raw messages).
+    ref_ids, ref_T  optional (v3) int64 (m,) + float64 (m,3,4): the device's poses T_w_r (top
+                3×4 rows) of keyframes r — those the edge links this keyframe to: its
+                strongest uploaded covisible keyframes and the nearest earlier uploaded one —
+                read at the same instant as T_w_c, in the same world frame. The edge's
+                device-derived between-factors use T_r_c = T_w_r⁻¹ T_w_c from one message, which
+                stays right when the device's world frame moves between uploads (it merges
+                the edge's map like a loop correction); a pose stored from r's own, earlier
+                message may be in an older frame.
 
 Versions: this code reads every version in SUPPORTED_VERSIONS; SCHEMA_VERSION is the newest.
 v2 = v1 + the optional `imu_cal` field of keyframe uploads (a v1 message carrying it is
+rejected); v3 = v2 + the optional `ref_ids`/`ref_T` pair (a v1/v2 message carrying them is
 rejected); all other layouts are identical. A writer uses the lowest version that expresses the
-message — v2 only for a keyframe carrying `imu_cal` — so stereo traffic stays byte-identical
-to v1 (older readers keep working) and stored v1 messages still decode.
+message — v3 for a keyframe carrying reference poses, else v2 for one carrying `imu_cal`, else
+v1 — so older readers keep reading what they can express and stored v1/v2 messages still decode
+(the edge then falls back to the poses stored from earlier messages).
 
 `encoded_size(msg)` is the exact byte count that goes on the wire (the `d` of Problem 2).
 """
@@ -60,15 +70,18 @@ from wire.codec import (
 from wire.keys import check_device_id
 
 __all__ = [
-    "KF_PX_SCALE", "MAX_COVIS", "MAX_FEATURES", "MAX_MAP_KEYFRAMES", "SCHEMA_VERSION",
+    "KF_PX_SCALE", "MAX_COVIS", "MAX_FEATURES", "MAX_MAP_KEYFRAMES", "MAX_REFS", "SCHEMA_VERSION",
     "SUPPORTED_VERSIONS", "TELEMETRY_KINDS", "ImuCalib", "ImuDelta", "KeyframeUpload", "KfAck",
     "MapAck", "MapDownlink", "Telemetry", "WireError", "WireVersionError", "decode",
     "decode_telemetry", "encode", "encode_telemetry", "encoded_size",
 ]
 
-SCHEMA_VERSION = 2
-SUPPORTED_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+SUPPORTED_VERSIONS = (1, 2, 3)
 _V1 = 1                      # layouts unchanged since v1 are written as v1
+_V_IMU_CAL = 2               # keyframe uploads with `imu_cal`
+_V_REFS = 3                  # keyframe uploads with `ref_ids` / `ref_T`
+MAX_REFS = 64
 MAX_FEATURES = 8000
 MAX_COVIS = 2000
 MAX_MAP_KEYFRAMES = 100_000
@@ -196,11 +209,27 @@ class ImuCalib:
         return bool(np.allclose(self.pack(), other.pack(), atol=tol, rtol=0))
 
 
+def _refs(o: dict[str, Any], w: str, kf_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validated (ref_ids (m,), ref_T (m,4,4)) of a v3 keyframe upload."""
+    ids = get_arr(o, "ref_ids", w, "<i8", ((0, MAX_REFS),))
+    rows = get_arr(o, "ref_T", w, "<f8", (ids.size, 3, 4))
+    if ids.size and (ids.min() < 0 or ids.max() > MAX_ID):
+        raise WireError(f"{w}.ref_ids: out of range")
+    if np.unique(ids).size != ids.size or kf_id in ids.tolist():
+        raise WireError(f"{w}.ref_ids: repeated id or the keyframe itself")
+    T = np.zeros((ids.size, 4, 4))
+    T[:, :3, :], T[:, 3, 3] = rows, 1.0
+    for i in range(ids.size):
+        check_pose(T[i], f"{w}.ref_T[{i}]")
+    return ids, T
+
+
 @dataclass
 class KeyframeUpload:
     """One keyframe, device → edge. Arrays in memory: keypoints float32 (n,2), descriptors
     uint8 (n,32), depth float32 (n,), covis int64 (m,2); intrinsics of the rectified left
-    camera (pixels) and the stereo baseline (m)."""
+    camera (pixels) and the stereo baseline (m); ref_ids (m,) / ref_T (m,4,4): the device's
+    poses of other keyframes at the instant T_w_c was read (None: not sent; see module doc)."""
 
     device_id: str
     kf_id: int
@@ -220,13 +249,29 @@ class KeyframeUpload:
     imu: ImuDelta | None = None
     point_ids: np.ndarray | None = None
     imu_cal: ImuCalib | None = None
+    ref_ids: np.ndarray | None = None
+    ref_T: np.ndarray | None = None  # noqa: N815
     TAG = "kf"
+
+    def version(self) -> int:
+        """The lowest schema version that expresses this message."""
+        if self.ref_ids is not None:
+            return _V_REFS
+        return _V_IMU_CAL if self.imu_cal is not None else _V1
+
+    def ref_poses(self) -> dict[int, np.ndarray]:
+        """{keyframe id: the device's T_w_r in this message's world frame} ({} if none)."""
+        if self.ref_ids is None or self.ref_T is None:
+            return {}
+        return {int(k): T for k, T in zip(self.ref_ids.tolist(), self.ref_T, strict=True)}
 
     def to_obj(self) -> dict[str, Any]:
         """Wire map (see module docstring for the compact encodings)."""
         kp = np.clip(np.rint(np.asarray(self.keypoints, np.float64) * KF_PX_SCALE), 0, 65535)
+        if (self.ref_ids is None) != (self.ref_T is None):
+            raise ValueError("ref_ids and ref_T go together")
         o: dict[str, Any] = {
-            "v": SCHEMA_VERSION if self.imu_cal is not None else _V1, "t": self.TAG,
+            "v": self.version(), "t": self.TAG,
             "device_id": self.device_id,
             "kf_id": int(self.kf_id), "t_ns": int(self.t_ns),
             "T_w_c": arr(self.T_w_c, "<f8"), "kp": arr(kp, "<u2"),
@@ -242,6 +287,11 @@ class KeyframeUpload:
             o["pids"] = arr(self.point_ids, "<i8")
         if self.imu_cal is not None:
             o["imu_cal"] = arr(self.imu_cal.pack(), "<f8")
+        if self.ref_ids is not None and self.ref_T is not None:
+            ids = np.asarray(self.ref_ids, np.int64).reshape(-1)
+            T = np.asarray(self.ref_T, np.float64).reshape(ids.size, 4, 4)
+            o["ref_ids"] = arr(ids, "<i8")
+            o["ref_T"] = arr(T[:, :3, :], "<f8")
         return o
 
     @classmethod
@@ -287,6 +337,13 @@ class KeyframeUpload:
             if "imu_cal" in o:
                 imu_cal = ImuCalib.unpack(get_arr(o, "imu_cal", w, "<f8", (IMU_CAL_BLOCK,)),
                                           f"{w}.imu_cal")
+        ref_ids = ref_T = None
+        if version >= _V_REFS:
+            known |= {"ref_ids", "ref_T"}
+            if ("ref_ids" in o) != ("ref_T" in o):
+                raise WireError(f"{w}.ref_ids: ref_ids and ref_T go together")
+            if "ref_ids" in o:
+                ref_ids, ref_T = _refs(o, w, kf_id)
         extra = set(o) - known
         if extra:
             raise WireError(f"{w}: unknown fields {sorted(extra)} (schema v{version})")
@@ -295,7 +352,7 @@ class KeyframeUpload:
             t_ns=get_int(o, "t_ns", w, 0, (1 << 63) - 1), T_w_c=T, keypoints=kpf,
             descriptors=desc, depth=depth, covis=covis, fx=cam[0], fy=cam[1], cx=cam[2],
             cy=cam[3], baseline_m=cam[4], width=wh[0], height=wh[1], imu=imu, point_ids=pids,
-            imu_cal=imu_cal)
+            imu_cal=imu_cal, ref_ids=ref_ids, ref_T=ref_T)
 
     def points_cam(self) -> tuple[np.ndarray, np.ndarray]:
         """(indices with depth, (m,3) points in the camera frame, metres)."""
