@@ -90,6 +90,8 @@ def spec_overrides(spec: RunSpec) -> list[str]:
         ov.append("run.frontend_cache=true")
     if spec.max_frames is not None:
         ov.append(f"run.max_frames={spec.max_frames}")
+    if spec.realtime:
+        ov.append("run.realtime=true")
     if spec.time_scale != 1.0:
         ov.append(f"link.time_scale={spec.time_scale}")
     if spec.l_loc is not None:

@@ -112,6 +112,10 @@ class RunSpec:
     seed: int
     max_frames: int | None = None
     time_scale: float = 1.0         # link.time_scale (compose runs play in real time × this)
+    # frames delivered at the camera rate (run.realtime): local mapping gets the time per
+    # frame a device has; unpaced runs with the front-end cache play 2–3× faster than real
+    # time and starve local mapping (BAs skipped/aborted → divergence on V102)
+    realtime: bool = False
     sweep: str = field(default="", compare=False)
 
     def spec_dict(self, with_seed: bool = True) -> dict[str, object]:
@@ -121,6 +125,8 @@ class RunSpec:
         d.pop("sweep")
         if d["time_scale"] == 1.0:
             d.pop("time_scale")
+        if not d["realtime"]:
+            d.pop("realtime")
         if not with_seed:
             d.pop("seed")
         d["key_version"] = KEY_VERSION
@@ -176,6 +182,7 @@ class Sweep:
     share: float = DEFAULT_SHARE
     trials: int = DEFAULT_TRIALS
     time_scale: float = 1.0
+    realtime: bool = True           # in-process runs paced at the camera rate (RunSpec)
     notes: str = ""
 
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
@@ -232,7 +239,8 @@ class Sweep:
                        upload_policy=upload, l_loc=l_loc if bounded else None,
                        l_f=min(ms.l_f, l_loc - 1) if bounded else None, constraint=con,
                        share=self.share, edge=edge, seed=0, max_frames=max_frames,
-                       time_scale=self.time_scale, sweep=self.name)
+                       time_scale=self.time_scale, sweep=self.name,
+                       realtime=self.realtime and edge != "compose")
 
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
