@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.camera import se3_inv
+from slam.camera import pose_delta, se3_inv
 
 
 @dataclass
@@ -262,8 +262,8 @@ class Map:
                 kf.T_w_c = T_new.copy()
                 if kf.velocity_w is not None:
                     kf.velocity_w = C[:3, :3] @ kf.velocity_w
-                ang = np.arccos(np.clip((np.trace(C[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
-                big = big or np.linalg.norm(C[:3, 3]) > world_m or ang > world_rad
+                d_m, d_rad = pose_delta(np.eye(4), C)
+                big = big or d_m > world_m or d_rad > world_rad
             n = self._n
             ref = self._first_kf[:n]
             valid = self._valid[:n]
