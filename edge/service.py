@@ -191,9 +191,6 @@ class EdgeService:
             before = m.imu_counts()
             loops = m.insert(kf)
             self.counters["stored"] += 1
-            for name, a, b in zip(("imu_factors", "imu_rejected", "imu_ignored"), before,
-                                  m.imu_counts(), strict=True):
-                self.counters[name] += b - a
             self._tel(m, "kf_event", {"kf_id": kf.kf_id, "event": "received"})
             for lc in loops:
                 self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,
@@ -202,6 +199,10 @@ class EdgeService:
                 log.info("device %s: loop %d-%d (%d inliers)", kf.device_id, lc.cand_id,
                          lc.query_id, lc.inliers)
             m.optimise(self.p.loop_iters if loops else 1)
+            # after the update: a batch the solver refuses turns its IMU factors into rejects
+            for name, a, b in zip(("imu_factors", "imu_rejected", "imu_ignored"), before,
+                                  m.imu_counts(), strict=True):
+                self.counters[name] += b - a
             self._tel(m, "latency", {"stage": "edge_optimisation", "kf_id": kf.kf_id,
                                      "loops": len(loops),
                                      "ms": (time.perf_counter() - t0) * 1e3})
@@ -276,7 +277,9 @@ class EdgeService:
     def _publish_snapshot(self) -> None:
         snap: dict[str, object] = dict(self.counters)
         snap["devices"] = {d: {"n_kf": len(m.kfs), "version": m.version,
-                               "acked_version": m.acked_version, "loops": len(m.loops)}
+                               "acked_version": m.acked_version, "loops": len(m.loops),
+                               "stale_links": m.graph.n_stale_links,
+                               **m.graph.solver_stats()}
                            for d, m in self.maps.items()}
         with self._snap_lock:
             self._snapshot = snap

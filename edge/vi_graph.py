@@ -55,7 +55,8 @@ from collections.abc import Callable
 import gtsam
 import numpy as np
 
-from slam.global_pose_graph import link_choice
+from slam.global_pose_graph import isam2_params, link_choice, solver_stats
+from slam.robust_isam import RecoveringISAM2, pose_fallbacks
 from wire.imu import GTSAM_TO_PHI_V_P
 from wire.schemas import ImuCalib, ImuDelta
 
@@ -128,13 +129,12 @@ class VIPoseGraph:
         self.covis_ref, self.max_links = covis_ref, max_links
         self.bias_sigmas = np.array([bias_prior_acc] * 3 + [bias_prior_gyro] * 3)
         self.dt_tol_s = dt_tol_s
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1
-        self._isam = gtsam.ISAM2(params)
+        self._solver = RecoveringISAM2(isam2_params)
         self._new: list[tuple[gtsam.NonlinearFactor, int | None]] = []   # (factor, stand-in of)
         self._init = gtsam.Values()
-        self._stand_in: dict[int, list[int]] = {}     # kf → iSAM2 indices of its stand-in
+        self._batch_imu: list[tuple[int, int]] = []   # IMU factors (i, k) of the pending batch
+        self._batch_nav: list[int] = []               # keyframes whose V/B the batch adds
+        self._stand_in: dict[int, list[int]] = {}     # kf → solver handles of its stand-in
         self._drop: set[int] = set()                  # kfs whose stand-in goes next update
         self.n_removed = 0
         self._device_T: dict[int, np.ndarray] = {}    # device T_w_b
@@ -149,6 +149,8 @@ class VIPoseGraph:
         self.n_loops = 0
         self.n_factors = 0
         self.n_stale_links = 0
+        self.n_fallbacks = 0          # batches GTSAM refused, replaced by a safer one
+        self.n_dropped_factors = 0
 
     # ---------------------------------------------------------------- GlobalPoseGraph API
     def __contains__(self, kf_id: object) -> bool:
@@ -244,22 +246,30 @@ class VIPoseGraph:
         self.n_factors += 1
 
     def update(self, n_iter: int = 1) -> None:
-        """Feed new factors/values to iSAM2 and iterate `n_iter` times."""
-        graph, tags = gtsam.NonlinearFactorGraph(), []
+        """Feed new factors/values to iSAM2 and iterate `n_iter` times. A batch GTSAM refuses
+        (slam.robust_isam) is replaced by its pose factors (its IMU factors refused as
+        imu_rejected["solve"], stand-ins kept), then by weak priors on its poses alone."""
+        factors, tags = [], []
         for f, tag in self._new:
             if tag is None or tag not in self._drop:   # a stand-in dropped before it was sent
-                graph.add(f)
+                factors.append(f)
                 tags.append(tag)
-        remove = [i for k in self._drop for i in self._stand_in.pop(k, [])]
-        res = self._isam.update(graph, self._init, remove)
-        for tag, idx in zip(tags, res.getNewFactorsIndices(), strict=True):
+        remove = [h for k in self._drop for h in self._stand_in.get(k, [])]
+        new, init = self._new, self._init
+        self._new, self._init = [], gtsam.Values()
+        handles = self._solver.update(factors, init, remove)
+        if handles is None:
+            handles, tags = self._fallback(factors, tags, init)
+        else:
+            for k in self._drop:
+                self._stand_in.pop(k, None)
+            self.n_removed += len(remove) + len(new) - len(tags)
+        for tag, h in zip(tags, handles, strict=True):
             if tag is not None:
-                self._stand_in.setdefault(tag, []).append(int(idx))
-        self.n_removed += len(remove) + len(self._new) - len(tags)
-        self._new, self._init, self._drop = [], gtsam.Values(), set()
-        for _ in range(max(0, n_iter - 1)):
-            self._isam.update()
-        est = self._isam.calculateEstimate()
+                self._stand_in.setdefault(tag, []).append(h)
+        self._drop, self._batch_imu, self._batch_nav = set(), [], []
+        self._solver.iterate(n_iter - 1)
+        est = self._solver.estimate
         for k in self._device_T:
             if est.exists(k):
                 self._est[k] = est.atPose3(k).matrix()
@@ -267,6 +277,42 @@ class VIPoseGraph:
             if est.exists(V(k)):
                 self._vel[k] = np.asarray(est.atVector(V(k)))
                 self._bias[k] = est.atConstantBias(B(k))
+
+    def _fallback(self, factors: list[gtsam.NonlinearFactor], tags: list[int | None],
+                  init: gtsam.Values) -> tuple[list[int], list[int | None]]:
+        """Apply the safer replacement of a refused batch; undo its IMU bookkeeping."""
+        pose_types = (gtsam.BetweenFactorPose3, gtsam.PriorFactorPose3)
+        pose_keys = [k for k in self._device_T if init.exists(k)]
+        tag_of = {id(f): t for f, t in zip(factors, tags, strict=True)}
+        order = list(self._device_T)
+
+        def link(k: int) -> gtsam.NonlinearFactor | None:   # to the keyframe inserted before
+            j = order.index(k)
+            if j == 0:
+                return None
+            prev = order[j - 1]
+            return gtsam.BetweenFactorPose3(
+                prev, k, gtsam.Pose3(np.linalg.inv(self._device_T[prev]) @ self._device_T[k]),
+                _cov_noise(self._Ad, *self.odo))
+
+        for fb, vals in pose_fallbacks(factors, init, pose_keys,
+                                       lambda f: isinstance(f, pose_types), link):
+            handles = self._solver.update(fb, vals)
+            if handles is not None:
+                break
+        else:
+            raise RuntimeError("iSAM2 refused even weak priors on the new poses: "
+                               + self._solver.last_error)
+        self.n_fallbacks += 1
+        self.n_dropped_factors += len(factors) - sum(id(f) in tag_of for f in fb)
+        self.imu_rejected["solve"] += len(self._batch_imu)
+        for i, k in self._batch_imu:
+            self.imu_edges.remove((i, k))
+            self._intervals.remove((self._t_ns[i], self._t_ns[k]))
+        for k in self._batch_nav:
+            self._vel.pop(k, None)
+            self._bias.pop(k, None)
+        return handles, [tag_of.get(id(f)) for f in fb]
 
     def pending(self) -> bool:
         """True when factors were added since the last update()."""
@@ -301,7 +347,11 @@ class VIPoseGraph:
 
     def isam(self) -> gtsam.ISAM2:
         """The underlying iSAM2 (introspection: factors, marginals)."""
-        return self._isam
+        return self._solver.isam
+
+    def solver_stats(self) -> dict[str, int | str]:
+        """Failed iSAM2 steps, rebuilds, refused batches and their fallbacks."""
+        return solver_stats(self._solver, self.n_fallbacks, self.n_dropped_factors)
 
     def _accept(self, i: int, k: int, d: ImuDelta) -> bool:
         ti, tk = self._t_ns.get(i), self._t_ns.get(k)
@@ -362,6 +412,7 @@ class VIPoseGraph:
         self._add(gtsam.BetweenFactorConstantBias(
             B(i), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(walk)))
         self.imu_edges.append((i, k))
+        self._batch_imu.append((i, k))
         self.n_factors += 1
 
     def _add(self, f: gtsam.NonlinearFactor, stand_in_of: int | None = None) -> None:
@@ -371,3 +422,4 @@ class VIPoseGraph:
         self._init.insert(V(k), np.asarray(v, np.float64))
         self._init.insert(B(k), b)
         self._vel[k], self._bias[k] = np.asarray(v, np.float64), b
+        self._batch_nav.append(k)

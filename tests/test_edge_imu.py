@@ -344,3 +344,52 @@ def test_device_uploads_a_subset_and_the_edge_chains_composed_deltas(v101) -> No
     for i, k in g.imu_edges:
         e_m, e_deg = _rel_err(kfs, P, i, k)
         assert e_m < 0.02 and e_deg < 0.3, (i, k, e_m, e_deg)
+
+
+def test_huge_imu_covariance_across_the_gap_does_not_break_the_map(v101) -> None:
+    """An IMU delta with a 1e8× covariance is the only link across the covisibility gap. With
+    GTSAM's default Cholesky every later update was "indeterminate" (and, before
+    slam.robust_isam, the map died: "key already exists"); the graphs use QR: no failure."""
+    kfs = _kfs(v101)
+    msgs = []
+    for k in kfs:
+        m = keyframe_message(k, k.extra["covis"], replace(CAM, imu=CAL), "dev0", True)
+        if k.id == GAP:
+            m = replace(m, imu=replace(m.imu, cov=m.imu.cov * 1e8))
+        msgs.append(encode(m))
+    svc, _ = _service()
+    g = _feed(svc, msgs).graph
+    st = svc.snapshot()["devices"]["dev0"]
+    assert st["solver_failures"] == 0 and st["fallbacks"] == 0
+    assert svc.snapshot()["imu_factors"] == N - 1
+    worst = max(_rel_err(kfs, g.poses(), j - 1, j)[0] for j in range(1, N))
+    assert worst < 0.02, worst        # measured 6.0 mm (the gap itself 4.7 mm, 0.41°)
+
+
+def test_refused_vi_batch_drops_its_imu_factor_and_the_map_goes_on(v101) -> None:
+    """A batch GTSAM refuses (a real failure, injected: a pose only a GPSFactor touches) is
+    replaced by its pose factors; its IMU factor is counted as rejected ("solve"), the velocity
+    and bias it introduced are forgotten, and the next delta starts a new chain."""
+    kfs = _kfs(v101, corrupt=False)
+    msgs = _msgs(kfs, replace(CAM, imu=CAL))
+    svc, _ = _service()
+    bad = 12
+    for j, b in enumerate(msgs):
+        if j == bad:
+            g = svc.maps["dev0"].graph
+            g._init.insert(10**6, gtsam.Pose3())
+            g._add(gtsam.GPSFactor(10**6, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1)))
+        svc.handle(keys.kf_up("dev0"), b)
+    m = svc.maps["dev0"]
+    m.optimise(3)
+    g = m.graph
+    c = svc.snapshot()
+    st = c["devices"]["dev0"]
+    assert st["fallbacks"] == 1 and st["batches_refused"] == 1 and c["handler_errors"] == 0
+    assert dict(g.imu_rejected) == {"solve": 1} and c["imu_rejected"] == 1
+    assert (bad - 1, bad) not in g.imu_edges and (bad, bad + 1) in g.imu_edges
+    assert c["imu_factors"] == N - 2 and len(g) == N
+    P = g.poses()
+    for j in range(1, N):
+        e_m, e_deg = _rel_err(kfs, P, j - 1, j)
+        assert e_m < 0.02 and e_deg < 0.3, (j, e_m, e_deg)
