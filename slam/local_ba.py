@@ -35,7 +35,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
-from slam.camera import StereoCamera, se3_inv
+from slam.camera import StereoCamera, se3_inv, se3_normalize
 from slam.map import Map
 from slam.pose_opt import CHI2_MONO, CHI2_STEREO
 
@@ -351,10 +351,10 @@ def _propagate_to_newer(map_: Map, prob: BAProblem, sol: BASolution) -> int:
     if not newer or newest not in loc or prob.T_w_c0 is None:
         return 0
     i = loc.index(newest)
-    T_corr = (sol.poses[i] @ prob.T_B_C) @ se3_inv(prob.T_w_c0[i])
+    T_corr = se3_normalize((sol.poses[i] @ prob.T_B_C) @ se3_inv(prob.T_w_c0[i]))
     for k in newer:
         kf = map_.keyframes[k]
-        kf.T_w_c = T_corr @ kf.T_w_c
+        kf.T_w_c = se3_normalize(T_corr @ kf.T_w_c)
         if kf.velocity_w is not None:
             kf.velocity_w = T_corr[:3, :3] @ kf.velocity_w
     pids = map_.recent_point_ids(newest + 1)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.camera import pose_delta, se3_inv
+from slam.camera import pose_delta, se3_inv, se3_normalize
 
 
 @dataclass
@@ -226,7 +226,7 @@ class Map:
         """Re-express the whole map in a new world frame (poses and points)."""
         with self.lock:
             for kf in self.keyframes.values():
-                kf.T_w_c = T_new_old @ kf.T_w_c
+                kf.T_w_c = se3_normalize(T_new_old @ kf.T_w_c)
                 if kf.velocity_w is not None:
                     kf.velocity_w = T_new_old[:3, :3] @ kf.velocity_w
             n = self._n
@@ -248,7 +248,11 @@ class Map:
             for k, T in poses.items():
                 kf = self.keyframes.get(int(k))
                 if kf is not None:
-                    corr[int(k)] = np.asarray(T, np.float64) @ se3_inv(kf.T_w_c)
+                    # re-projected onto SE(3): C·T with a slightly non-rigid C, then C from
+                    # that T, doubled the error per merge (6.8e-6 after 3 merges on V102 VI;
+                    # the edge refuses poses off by > 1e-3)
+                    corr[int(k)] = se3_normalize(
+                        np.asarray(T, np.float64) @ se3_inv(kf.T_w_c))
             if not corr:
                 return 0
             newest = max(corr)
@@ -259,7 +263,7 @@ class Map:
             for k, C in corr.items():
                 kf = self.keyframes[k]
                 T_new = np.asarray(poses[k], np.float64) if k in poses else C @ kf.T_w_c
-                kf.T_w_c = T_new.copy()
+                kf.T_w_c = se3_normalize(T_new)
                 if kf.velocity_w is not None:
                     kf.velocity_w = C[:3, :3] @ kf.velocity_w
                 d_m, d_rad = pose_delta(np.eye(4), C)

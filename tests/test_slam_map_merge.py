@@ -37,3 +37,20 @@ def test_corrections_move_listed_newer_keyframes_and_their_points() -> None:
     assert mp.world_version == wv + 1
     assert mp.apply_corrections({1: mp.keyframes[1].T_w_c.copy()}) == 2
     assert mp.world_version == wv + 1                                # no-op: no bump
+
+
+def test_repeated_merges_keep_poses_rigid() -> None:
+    """Each merge composes corrections with the poses; a slightly non-rigid edge pose (1e-8,
+    as a float round trip gives) used to double its error per merge until the edge refused
+    the device's uploads (rotation not orthonormal within 1e-3)."""
+    mp = Map()
+    for k in range(3):
+        mp.add_keyframe(_kf(k, se3_exp(np.array([0.1 * k, 0, 0, 0, 0.02 * k, 0]))))
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        T = mp.keyframes[1].T_w_c @ se3_exp(rng.normal(0, 0.01, 6))
+        T[:3, :3] += rng.normal(0, 1e-8, (3, 3))                     # not quite a rotation
+        mp.apply_corrections({1: T})
+    for kf in mp.keyframes.values():
+        R = kf.T_w_c[:3, :3]
+        assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
