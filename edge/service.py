@@ -279,6 +279,7 @@ class EdgeService:
         snap["devices"] = {d: {"n_kf": len(m.kfs), "version": m.version,
                                "acked_version": m.acked_version, "loops": len(m.loops),
                                "stale_links": m.graph.n_stale_links,
+                               "imu_rejected": dict(getattr(m.graph, "imu_rejected", {})),
                                **m.graph.solver_stats()}
                            for d, m in self.maps.items()}
         with self._snap_lock:

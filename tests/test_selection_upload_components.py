@@ -1,5 +1,7 @@
 """Problem 2 with candidates split into components not connected to the edge's map."""
 
+import pytest
+
 from adaptslam.config import SelectionConfig
 from slam.selection import get_policy
 from slam.uncertainty import PoseGraph
@@ -32,3 +34,17 @@ def test_connected_only_case_is_unchanged() -> None:
     sizes = {i: 100 for i in range(6)}
     assert pol.select_upload(_graph(), [2], [0, 1], sizes, 250.0) == [2]
     assert pol.select_upload(_graph(), [2, 3, 4, 5], [0, 1], sizes, 50.0) == []
+
+
+@pytest.mark.parametrize("name", ["adaptslam", "bruteforce"])
+def test_a_segment_alone_is_still_uploaded(name: str) -> None:
+    """No candidate in the map's segment (every new keyframe after a tracking reset): the old
+    loop stopped there and uploaded nothing, window after window (V102 fig5: 4 of 223)."""
+    pol = get_policy(name, SelectionConfig())
+    sizes = {i: 100 for i in range(6)}
+    out = pol.select_upload(_graph(), [3, 4, 5], [0, 1], sizes, 250.0)
+    assert len(out) == 2 and set(out) <= {3, 4, 5}
+    assert 3 in out                    # its oldest keyframe anchors the segment
+    # next window: 3 is on the edge and anchors its segment; 4 and 5 fit the budget
+    assert sorted(pol.select_upload(_graph(), [4, 5], [0, 1, 3], sizes, 250.0)) == [4, 5]
+    assert pol.select_upload(_graph(), [4, 5], [0, 1, 3], sizes, 150.0) == [4]   # stronger

@@ -31,6 +31,7 @@ from slam.selection.base import (
     LocalSelection,
     covisible_fixed,
     finish_local,
+    upload_segments,
     validate_local,
     validate_upload,
 )
@@ -89,20 +90,15 @@ class Policy:
         cands, edge = validate_upload(graph, candidates, on_edge, sizes, budget_bytes)
         left = float(budget_bytes)
         chosen: list[int] = []
-        # Problem 2 on the map's component first; candidates with no path to it (a new map
-        # segment after tracking loss, say) cannot be valued by that objective, so each such
-        # component is then treated as its own map anchored on its oldest keyframe, while
-        # budget remains — budget is not left idle while keyframes wait.
-        while cands:
-            more = budgeted_upload(graph, cands, edge, sizes, left, H=self.H,
+        # Problem 2 on each map segment in turn (base.upload_segments), the main map first,
+        # with the budget the earlier segments left. Before, a segment no on-edge keyframe
+        # reached stopped the loop: after a tracking reset on V102 (fig5, unlimited link) the
+        # device uploaded 4 of 223 keyframes.
+        for seg_cands, seg_edge in upload_segments(graph, cands, edge):
+            more = budgeted_upload(graph, seg_cands, seg_edge, sizes, left, H=self.H,
                                    l_thr=self.l_thr, mode=self.reuse)
-            if not more:
-                break
             chosen += more
             left -= sum(sizes[c] for c in more)
-            reached = graph.component([*edge, *chosen], cands)
-            cands = [c for c in cands if c not in reached]
-            edge = []
         return chosen
 
 

@@ -114,6 +114,27 @@ def validate_upload(graph: PoseGraph, candidates: Sequence[int], on_edge: Sequen
     return cands, edge
 
 
+def upload_segments(graph: PoseGraph, cands: list[int], edge: list[int]
+                    ) -> list[tuple[list[int], list[int]]]:
+    """The map segments that hold candidates, for Problem 2 one segment at a time:
+    (candidates, on-edge ids) of each connected component of the graph on K_g,edge ∪
+    candidates, oldest first (the map's first keyframe leads). A segment without on-edge
+    keyframes (after a tracking reset, say) is its own map, anchored on its oldest keyframe:
+    it cannot be valued by the main map's objective, but its keyframes must not wait forever."""
+    nodes = [*edge, *cands]
+    seen: set[int] = set()
+    out = []
+    for n in sorted(nodes, key=graph.order):
+        if n in seen:
+            continue
+        comp = graph.component([n], nodes)
+        seen |= comp
+        cs = [c for c in cands if c in comp]
+        if cs:
+            out.append((cs, [e for e in edge if e in comp]))
+    return out
+
+
 def _unique(ids: list[int]) -> list[int]:
     seen: set[int] = set()
     out = []

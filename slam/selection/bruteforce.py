@@ -46,6 +46,7 @@ from slam.selection.base import (
     covisible_fixed,
     finish_local,
     local_component,
+    upload_segments,
     validate_local,
     validate_upload,
 )
@@ -229,8 +230,17 @@ class Policy:
                       on_edge: Sequence[int], sizes: Mapping[int, int],
                       budget_bytes: float) -> list[int]:
         cands, edge = validate_upload(graph, candidates, on_edge, sizes, budget_bytes)
-        gauge, prefix, base, pool, room = upload_problem(graph, cands, edge, sizes,
-                                                         float(budget_bytes))
+        left, chosen = float(budget_bytes), []
+        for seg_cands, seg_edge in upload_segments(graph, cands, edge):   # as AdaptSLAM
+            more = self._upload_segment(graph, seg_cands, seg_edge, sizes, left)
+            chosen += more
+            left -= sum(sizes[c] for c in more)
+        return chosen
+
+    def _upload_segment(self, graph: PoseGraph, cands: list[int], edge: list[int],
+                        sizes: Mapping[int, int], budget: float) -> list[int]:
+        """Problem 2 exactly on one map segment."""
+        gauge, prefix, base, pool, room = upload_problem(graph, cands, edge, sizes, budget)
         if gauge is None or not pool:
             return prefix
         self._check(2 ** len(pool), f"Problem 2 (2^{len(pool)} subsets)")
