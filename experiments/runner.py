@@ -438,6 +438,7 @@ def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int 
     if not todo:
         summary.seconds = time.monotonic() - t0
         return summary
+    fill_frontends(todo, jobs, progress)
     bar = _Progress(len(todo), progress)
     with bar, ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         futs = {pool.submit(executor, s, db, runs_root, timeout_s): s for s in todo}
@@ -452,6 +453,33 @@ def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int 
             raise
     summary.seconds = time.monotonic() - t0
     return summary
+
+
+def fill_frontends(specs: Sequence[RunSpec], jobs: int, progress: bool) -> None:
+    """Fill the front-end cache of every sequence a paced in-process run will read, before
+    the runs start (device.frontend_fill: a paced run computing ORB itself drops frames).
+    A sequence that cannot be loaded is left to its runs, which record the error."""
+    from adaptslam.config import Config
+    from adaptslam.paths import DataNotFoundError
+    from device.frontend_fill import fill_frontend_cache
+
+    n_features = Config().run.n_features
+    frames: dict[str, int | None] = {}
+    for s in specs:
+        if s.edge != "compose" and s.realtime:
+            prev = frames.get(s.sequence, 0)
+            frames[s.sequence] = None if prev is None or s.max_frames is None \
+                else max(prev, s.max_frames)
+    for name, n in sorted(frames.items()):
+        try:
+            info = fill_frontend_cache(name, n_features, jobs=max(1, jobs), progress=progress,
+                                       max_frames=n)
+        except (DataNotFoundError, ValueError) as e:
+            print(f"sweep: front end of {name} not prefilled: {e}", flush=True)
+            continue
+        if info["filled"] or info["bad"]:
+            print(f"sweep: front end of {name}: {info['filled']} frames cached in "
+                  f"{info['seconds']:.0f} s ({info['bad']} unreadable)", flush=True)
 
 
 class _Progress:

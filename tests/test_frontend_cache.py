@@ -61,3 +61,23 @@ def test_roundtrip_and_key(tmp_path: Path) -> None:
     assert k == frontend_key(**base)
     assert k != frontend_key(**{**base, "orb": {"n": 1200}})
     assert k != frontend_key(**{**base, "subpixel": False})
+
+
+def test_prefilled_cache_is_what_the_run_reads(tmp_path: Path, monkeypatch) -> None:
+    """device.frontend_fill (2 worker processes) computes the same front end under the same
+    key: the run afterwards reads every frame from it, and its trajectory is the uncached
+    one, bit for bit."""
+    from device.frontend_fill import fill_frontend_cache
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ADAPTSLAM_CACHE", str(cache))
+    info = fill_frontend_cache("euroc-micro", jobs=2, progress=False, max_frames=40)
+    assert (info["missing"], info["filled"], info["bad"]) == (40, 40, 0)
+    assert fill_frontend_cache("euroc-micro", jobs=2, progress=False,
+                               max_frames=40)["missing"] == 0
+    ref = run(tmp_path / "ref", tmp_path / "other-cache", cached=False)
+    got = run(tmp_path / "c", cache, cached=True)
+    assert got["frontend_cache"]["hits"] == 40 and got["frontend_cache"]["writes"] == 0
+    assert (tmp_path / "c" / "trajectory.txt").read_bytes() == \
+        (tmp_path / "ref" / "trajectory.txt").read_bytes()
+    assert ref["tracked"] == got["tracked"] == 40
