@@ -228,6 +228,11 @@ def compose_command(spec: RunSpec, out_dir: Path, timeout_s: float = DEFAULT_TIM
                TIME_SCALE=str(spec.time_scale), RUN_TIMEOUT_S=str(int(timeout_s)))
     if spec.max_frames is not None:
         env["MAX_FRAMES"] = str(spec.max_frames)
+    # this interpreter's venv: a sweep running from a snapshot (no .venv of its own) must
+    # still find the tools and the pip that builds the app image
+    bin_dir = Path(sys.executable).parent
+    env.setdefault("ADAPTSLAM_BIN", str(bin_dir))
+    env.setdefault("HOST_PIP", str(bin_dir / "pip"))
     return ["bash", str(RUN_TRACE_SCRIPT), str(spec.constraint.trace), spec.sequence,
             spec.policy, spec.mode], env
 

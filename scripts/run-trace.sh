@@ -8,7 +8,7 @@
 #
 # Environment: LINK_SCALE (share of the trace for SLAM, default 0.01), TIME_SCALE (default 0.1: this Python device tracks at 3-10 fps and local BA stalls tracking),
 # DELAY_MS (one-way, default 20), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
-# RUN_TIMEOUT_S (default 3600), ADAPTSLAM_SHARED / ADAPTSLAM_CACHE / ADAPTSLAM_RESULTS
+# RUN_TIMEOUT_S (default 3600), ADAPTSLAM_BIN (venv bin folder), ADAPTSLAM_SHARED / ADAPTSLAM_CACHE / ADAPTSLAM_RESULTS
 # (host folders), PROBE=1 (data-path probe instead of SLAM), NO_DOCKER=1 (in-process path).
 # Steps: check the names, build missing images (make images), render the sequence if it is not
 # cached, run the stack (scripts/stack.py), print results/<run-id>/ and the headline table.
@@ -23,7 +23,7 @@ die() { echo "run-trace: error: $1" >&2; exit "${2:-1}"; }
 
 [ $# -eq 4 ] || die "usage: scripts/run-trace.sh TRACE SEQUENCE POLICY MODE" 2
 TRACE=$1 SEQUENCE=$2 POLICY=$3 MODE=$4
-BIN=$project/.venv/bin
+BIN=${ADAPTSLAM_BIN:-$project/.venv/bin}   # a snapshot run (adaptslam sweep --snapshot) passes its venv
 [ -x "$BIN/adaptslam" ] || die "$BIN/adaptslam missing: run \`make setup\`"
 export ADAPTSLAM_SHARED=${ADAPTSLAM_SHARED:-$(cd "$project/.." && pwd)/shared}
 export ADAPTSLAM_CACHE=${ADAPTSLAM_CACHE:-$project/data}
