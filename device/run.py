@@ -176,6 +176,10 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         T_w_b0[:3, :3] = init.R_w_b
         T_w_c0 = T_w_b0 @ T_B_C
     fcache = frontend_cache_for(seq, cam, ex, tracker) if run.frontend_cache else None
+    # the selection kernels (numba) load or compile now, not on the first keyframe: a first
+    # compile took 6.6 s inside local mapping (V102 VI inproc, selection_ms max)
+    from slam.selection import kernels as selection_kernels
+    jit_s = selection_kernels.warm_up()
     player = Player(seq, rect, run.max_frames, run.realtime, cfg.link.time_scale,
                     skip_images=fcache.has if fcache is not None else None)
     tel.emit("run", 0.0, {"event": "start", "config": cfg.to_dict(), "sequence": seq.name,
@@ -299,6 +303,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             "skipped_queued": mapper.n_skipped, "ba_aborted": mapper.n_aborted,
             "ba_rejected": mapper.n_rejected,
             "selection_ms": percentiles(s.selection_ms for s in ran),
+            "selection_jit_warm_up_s": jit_s,
             "ba_ms": percentiles(s.ba_ms for s in ran),
             **_ba_parts(lm_stats),
             "mean_local": float(np.mean([len(s.local) for s in ran])) if ran else 0,

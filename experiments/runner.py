@@ -444,6 +444,9 @@ def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int 
         summary.seconds = time.monotonic() - t0
         return summary
     fill_frontends(todo, jobs, progress)
+    from slam.selection import kernels
+
+    kernels.warm_up()                  # compile once here, not in every run's first keyframe
     bar = _Progress(len(todo), progress)
     with bar, ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         futs = {pool.submit(executor, s, db, runs_root, timeout_s): s for s in todo}
