@@ -280,6 +280,7 @@ class EdgeService:
                                "acked_version": m.acked_version, "loops": len(m.loops),
                                "stale_links": m.graph.n_stale_links,
                                "imu_rejected": dict(getattr(m.graph, "imu_rejected", {})),
+                               "imu_split": getattr(m.graph, "n_split", 0),
                                **m.graph.solver_stats()}
                            for d, m in self.maps.items()}
         with self._snap_lock:

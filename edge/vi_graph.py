@@ -41,6 +41,9 @@ A delta whose start keyframe is not on the edge yet (out-of-order arrival) waits
 keyframe gets the fallback link as a stand-in, removed from iSAM2 in the update that adds the
 IMU factor once the start keyframe arrives (a component held only by a weak prior would be
 ill-conditioned next to the IMU factors' information, ~1e10).
+A keyframe j uploaded after a later one k (the upload policy skipped it, then sent it): its
+delta i→j lies inside the factor i→k already in the graph; i→k is replaced by i→j and j→k
+(wire.imu.split: exact for the device's composed deltas), counted in `n_split`.
 A delta is refused and counted in `imu_rejected[reason]` when it runs backwards in time
 ("order"), its Δt disagrees with the keyframes' timestamps by more than `dt_tol_s` ("dt"), its
 interval overlaps an IMU factor already in the graph ("overlap": no double counting), or its Σ
@@ -57,7 +60,7 @@ import numpy as np
 
 from slam.global_pose_graph import isam2_params, link_choice, solver_stats
 from slam.robust_isam import RecoveringISAM2, pose_fallbacks
-from wire.imu import GTSAM_TO_PHI_V_P
+from wire.imu import GTSAM_TO_PHI_V_P, split
 from wire.schemas import ImuCalib, ImuDelta
 
 
@@ -133,6 +136,9 @@ class VIPoseGraph:
         self._new: list[tuple[gtsam.NonlinearFactor, int | None]] = []   # (factor, stand-in of)
         self._init = gtsam.Values()
         self._batch_imu: list[tuple[int, int]] = []   # IMU factors (i, k) of the pending batch
+        self._imu_delta: dict[tuple[int, int], ImuDelta] = {}   # delta of each IMU factor
+        self._imu_handles: dict[tuple[int, int], list[int]] = {}  # its solver handles
+        self._split: set[tuple[int, int]] = set()     # IMU factors to replace next update
         self._batch_nav: list[int] = []               # keyframes whose V/B the batch adds
         self._stand_in: dict[int, list[int]] = {}     # kf → solver handles of its stand-in
         self._drop: set[int] = set()                  # kfs whose stand-in goes next update
@@ -149,6 +155,7 @@ class VIPoseGraph:
         self.n_loops = 0
         self.n_factors = 0
         self.n_stale_links = 0
+        self.n_split = 0              # IMU factors split by a keyframe that came late
         self.n_fallbacks = 0          # batches GTSAM refused, replaced by a safer one
         self.n_dropped_factors = 0
 
@@ -188,6 +195,7 @@ class VIPoseGraph:
             self.imu_rejected["no_time"] += 1
         for later, d in self._pending.pop(kf_id, []):
             imu_now.append((kf_id, later, d))
+        imu_now = [e for i, k, d in imu_now for e in self._split_late(i, k, d)]
         imu_now = [e for e in imu_now if self._accept(*e)]
         # a bridge from this keyframe has come: the later keyframe's stand-in link goes
         self._drop.update(k for _, k, _ in imu_now if k != kf_id)
@@ -251,10 +259,12 @@ class VIPoseGraph:
         imu_rejected["solve"], stand-ins kept), then by weak priors on its poses alone."""
         factors, tags = [], []
         for f, tag in self._new:
-            if tag is None or tag not in self._drop:   # a stand-in dropped before it was sent
+            # a stand-in dropped, or an IMU factor split, before it was sent
+            if tag is None or (tag not in self._drop and tag not in self._split):
                 factors.append(f)
                 tags.append(tag)
         remove = [h for k in self._drop for h in self._stand_in.get(k, [])]
+        remove += [h for e in self._split for h in self._imu_handles.get(e, [])]
         new, init = self._new, self._init
         self._new, self._init = [], gtsam.Values()
         handles = self._solver.update(factors, init, remove)
@@ -263,11 +273,16 @@ class VIPoseGraph:
         else:
             for k in self._drop:
                 self._stand_in.pop(k, None)
+            for e in self._split:
+                self._imu_handles.pop(e, None)
             self.n_removed += len(remove) + len(new) - len(tags)
         for tag, h in zip(tags, handles, strict=True):
-            if tag is not None:
+            if isinstance(tag, tuple):
+                self._imu_handles.setdefault(tag, []).append(h)
+            elif tag is not None:
                 self._stand_in.setdefault(tag, []).append(h)
         self._drop, self._batch_imu, self._batch_nav = set(), [], []
+        self._split = set()
         self._solver.iterate(n_iter - 1)
         est = self._solver.estimate
         for k in self._device_T:
@@ -312,6 +327,11 @@ class VIPoseGraph:
         for k in self._batch_nav:
             self._vel.pop(k, None)
             self._bias.pop(k, None)
+        for i, k in self._split:             # their removal was refused too: they stay
+            if (i, k) in self._imu_handles:
+                self.imu_edges.append((i, k))
+                self._intervals.append((self._t_ns[i], self._t_ns[k]))
+                self.n_split -= 1
         return handles, [tag_of.get(id(f)) for f in fb]
 
     def pending(self) -> bool:
@@ -407,16 +427,42 @@ class VIPoseGraph:
         cov = d.cov[np.ix_(P, P)]
         f = gtsam.ImuFactor(i, V(i), k, V(k), B(i), preintegration_of(d, self.g))
         self._add(f.cloneWithNewNoiseModel(
-            gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))))
+            gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))), (i, k))
         walk = np.r_[[self.calib.acc_walk] * 3, [self.calib.gyro_walk] * 3] * np.sqrt(d.dt_s)
         self._add(gtsam.BetweenFactorConstantBias(
-            B(i), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(walk)))
+            B(i), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(walk)),
+            (i, k))
+        self._imu_delta[(i, k)] = d
         self.imu_edges.append((i, k))
         self._batch_imu.append((i, k))
         self.n_factors += 1
 
-    def _add(self, f: gtsam.NonlinearFactor, stand_in_of: int | None = None) -> None:
-        self._new.append((f, stand_in_of))
+    def _add(self, f: gtsam.NonlinearFactor,
+             tag: int | tuple[int, int] | None = None) -> None:
+        """Queue a factor; tag: the keyframe it stands in for, or the IMU pair (i, k)."""
+        self._new.append((f, tag))
+
+    def _split_late(self, i: int, j: int, d: ImuDelta) -> list[tuple[int, int, ImuDelta]]:
+        """i→j (j newly arrived) inside an IMU factor i→k already in the graph — j was
+        uploaded after k: replace i→k by i→j and j→k (wire.imu.split, exact for the device's
+        composed deltas) instead of refusing i→j as an overlap. Otherwise [(i, j, d)]."""
+        tj = self._t_ns.get(j)
+        ti = self._t_ns.get(i)
+        if tj is None or ti is None:
+            return [(i, j, d)]
+        for e in self.imu_edges:
+            a, k = e
+            if a == i and self._t_ns.get(k, -1) > tj and e in self._imu_delta:
+                try:
+                    jk = split(self._imu_delta[e], d, j)
+                except ValueError:
+                    return [(i, j, d)]
+                self.imu_edges.remove(e)
+                self._intervals.remove((ti, self._t_ns[k]))
+                self._split.add(e)
+                self.n_split += 1
+                return [(i, j, d), (j, k, jk)]
+        return [(i, j, d)]
 
     def _new_nav(self, k: int, v: np.ndarray, b: gtsam.imuBias.ConstantBias) -> None:
         self._init.insert(V(k), np.asarray(v, np.float64))

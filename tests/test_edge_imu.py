@@ -337,8 +337,14 @@ def test_device_uploads_a_subset_and_the_edge_chains_composed_deltas(v101) -> No
     assert isinstance(g, VIPoseGraph)
     c = link.edge.snapshot()
     assert c["imu_factors"] + c["imu_rejected"] == len(up) - 1 and c["handler_errors"] == 0
-    assert dict(g.imu_rejected) == {"overlap": 1}        # 4 sent late: 3→4 lies inside 3→5
-    assert (3, 5) in g.imu_edges and (6, 8) in g.imu_edges   # across keyframes never uploaded
+    # 4 sent late: 3→4 lies inside 3→5, which is split into 3→4 and 4→5 (wire.imu.split)
+    assert dict(g.imu_rejected) == {} and g.n_split == 1 and c["imu_factors"] == len(up) - 1
+    assert (3, 4) in g.imu_edges and (4, 5) in g.imu_edges and (3, 5) not in g.imu_edges
+    assert (6, 8) in g.imu_edges                         # across a keyframe never uploaded
+    fg = g.isam().getFactorsUnsafe()
+    imu_keys = sorted(tuple(fg.at(i).keys())[::2][:2] for i in range(fg.size())
+                      if isinstance(fg.at(i), gtsam.ImuFactor))
+    assert (3, 5) not in imu_keys and (3, 4) in imu_keys and (4, 5) in imu_keys
     m.optimise(3)
     P = g.poses()
     for i, k in g.imu_edges:

@@ -56,3 +56,35 @@ def chain(deltas: list[ImuDelta]) -> ImuDelta:
     for d in deltas[1:]:
         out = compose(out, d)
     return out
+
+
+def split(ik: ImuDelta, ij: ImuDelta, j_id: int) -> ImuDelta:
+    """The j→k part of i→k given its i→j part (both start at keyframe i; j = `j_id`, the
+    result's prev_kf_id): compose(ij, split(ik, ij, j)) = ik. The means invert the composition
+    above; Σ_jk = B⁻¹ (Σ_ik − A Σ_ij Aᵀ) B⁻ᵀ, exact when both deltas are chains of the same
+    per-keyframe deltas (as the device composes them), eigenvalues floored at 1e-9 of the
+    largest against rounding. Biases: i→k's. ValueError unless i→j is the shorter one."""
+    dt = ik.dt_s - ij.dt_s
+    if not dt > 0:
+        raise ValueError(f"split: i→j ({ij.dt_s} s) must be shorter than i→k ({ik.dt_s} s)")
+    R1 = ij.dR
+    dR = R1.T @ ik.dR
+    dv = R1.T @ (ik.dv - ij.dv)
+    dp = R1.T @ (ik.dp - ij.dp - ij.dv * dt)
+    A = np.zeros((9, 9))
+    A[0:3, 0:3] = dR.T
+    A[3:6, 0:3] = -R1 @ skew(dv)
+    A[3:6, 3:6] = np.eye(3)
+    A[6:9, 0:3] = -R1 @ skew(dp)
+    A[6:9, 3:6] = dt * np.eye(3)
+    A[6:9, 6:9] = np.eye(3)
+    Binv = np.zeros((9, 9))
+    Binv[0:3, 0:3] = np.eye(3)
+    Binv[3:6, 3:6] = R1.T
+    Binv[6:9, 6:9] = R1.T
+    C = Binv @ (ik.cov - A @ ij.cov @ A.T) @ Binv.T
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    w = np.maximum(w, 1e-9 * max(float(w.max()), 0.0) + 1e-300)
+    return ImuDelta(prev_kf_id=int(j_id), dt_s=dt,
+                    dR=dR, dv=dv, dp=dp, bias_g=ik.bias_g.copy(), bias_a=ik.bias_a.copy(),
+                    cov=(V * w) @ V.T)
