@@ -24,8 +24,8 @@ cannot have searched more either. It is exact on the searched set. With
 the count) when the number of combinations exceeds `cfg.bruteforce_max_combinations` (for
 Problem 1 the count is exact: each K_loc only enumerates the anchors adjacent to it).
 Evaluation is batched: Cholesky of stacks of matrices; Problem 1's joint enumeration runs
-compiled (kernels.bf_joint_block) when numba is importable, in the same order (first strict
-maximum wins).
+compiled (bruteforce_kernel.bf_joint_block) when numba is importable, in the same order
+(first strict maximum wins).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.selection import kernels
+from slam.selection import bruteforce_kernel, kernels
 from slam.selection.adaptslam import upload_problem
 from slam.selection.base import (
     FIXED_RULE_ORBSLAM3,
@@ -119,7 +119,7 @@ class Policy:
 
     def __init__(self, cfg: Any) -> None:
         self.max_combinations = int(cfg.bruteforce_max_combinations)
-        self.compiled = True      # Problem 1 enumeration in kernels.bf_joint_block if importable
+        self.compiled = True      # Problem 1 enumeration compiled if numba is importable
         # Problem 1: search the candidates nearest k, as many as the cap allows (False:
         # the whole component or refuse)
         self.restrict = bool(getattr(cfg, "bruteforce_restrict", True))
@@ -200,7 +200,7 @@ class Policy:
                     best_ld, best_loc, best_fix = float(lds[i]), tuple(block[i]), ()
                 continue
             if kernels.AVAILABLE and self.compiled:
-                ld_b, i_b, c_b, n_b = kernels.bf_joint_block(W, wa, Wfr, block, l_f)
+                ld_b, i_b, c_b, n_b = bruteforce_kernel.bf_joint_block(W, wa, Wfr, block, l_f)
                 count += int(n_b)
                 if i_b >= 0 and ld_b > best_ld:
                     best_ld, best_loc = float(ld_b), tuple(block[i_b].tolist())

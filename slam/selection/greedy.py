@@ -24,7 +24,7 @@ from typing import Literal
 
 import numpy as np
 
-from slam.selection import kernels
+from slam.selection import anchor_kernels, kernels
 from slam.selection.reuse import (
     approx_gains,
     batched_direct_gains,
@@ -244,11 +244,11 @@ def lazy_greedy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int, batch: int = 3
     pool anchor. The objective is monotone submodular (Lemma 5), so lazy evaluation (stale
     gains are upper bounds; the top is accepted once it is fresh) returns exactly the plain
     greedy's choice. Stale entries are re-evaluated `batch` at a time in one vectorised call
-    (numpy engine) or one at a time (compiled engine, kernels.lazy_anchors). Anchors with no
+    (numpy engine) or one at a time (compiled engine, anchor_kernels.lazy_anchors). Anchors with no
     positive gain are never chosen. Returns (pool indices in the order chosen, total gain,
     stats)."""
     if engine == "numba" or (engine == "auto" and kernels.AVAILABLE):
-        return kernels.lazy_anchors(A, Wfp, l_f)
+        return anchor_kernels.lazy_anchors(A, Wfp, l_f)
     m, P = Wfp.shape
     if l_f <= 0 or P == 0 or m == 0:
         return [], 0.0, {"n_evals": 0}

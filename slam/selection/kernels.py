@@ -16,73 +16,28 @@ Ranking (as greedy.grow): keys rounded to 1e-9, stable descending order over the
 (state, candidate) order, the top h distinct sets kept; budgeted form ranks gain per byte and
 keeps every reached state as a possible answer, plus the best feasible single keyframe.
 
-Problem 4's lazy greedy (`lazy_anchors`) is compiled too (same objective as
-greedy.lazy_greedy_anchors; child inverses there are recomputed by Cholesky, m ≤ l_loc + 1).
-
-All functions are `numba.njit(cache=True)`; `AVAILABLE` is False when numba cannot be
-imported or ADAPTSLAM_NO_NUMBA is set (greedy then uses its numpy path). `warm_up()`
-compiles (or loads from the on-disk cache) every specialisation once and returns the time
-it took (seconds).
+Shared primitives (Cholesky, Alg. 3's rank-s factorisation, `njit`, `AVAILABLE`) are in
+kernel_core; Problem 4's compiled lazy greedy in anchor_kernels, Problem 1's exhaustive block in
+bruteforce_kernel. All are `numba.njit(cache=True)`; without numba greedy uses its numpy path.
+`warm_up()` compiles (or loads from the on-disk cache) every specialisation of all of them once
+and returns the time it took (seconds); `cache_stats()` sums their cache hits/misses.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
 
-try:
-    if os.environ.get("ADAPTSLAM_NO_NUMBA"):
-        raise ImportError("ADAPTSLAM_NO_NUMBA set")
-    import numba
-
-    njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-    AVAILABLE = True
-except ImportError:   # pragma: no cover - exercised by the fallback test via the env var
-    AVAILABLE = False
-
-    def njit(f):      # type: ignore[no-redef]
-        return f
+from slam.selection.anchor_kernels import lazy_anchors, lazy_anchors_kernel
+from slam.selection.bruteforce_kernel import bf_joint_block
+from slam.selection.kernel_core import AVAILABLE, chol, factor_m, njit
 
 MODE_REUSE = 0
 MODE_DIRECT = 1
 MODE_CHECK = 2     # the beam runs on REUSE gains; every pair is also factored directly
 NO_LIMIT = -1
-
-
-_RESCALE_HI = 1e200   # pivot products are folded into a log before they can overflow
-_RESCALE_LO = 1e-200
-
-
-@njit
-def _chol(P: np.ndarray, n: int) -> tuple[bool, float]:
-    """In-place upper Cholesky P[:n, :n] = UᵀU from the upper triangle (right-looking, every
-    inner loop runs along a row: contiguous, vectorisable). Returns (positive definite,
-    log det P); the log det is the log of the product of the pivots (folded into a running log
-    only when the product leaves [1e-200, 1e200]), so one log per factorisation. Shared by the
-    reuse and the direct mode."""
-    prod = 1.0
-    acc = 0.0
-    for k in range(n):
-        d = P[k, k]
-        if not d > 0.0:
-            return False, -math.inf
-        prod *= d
-        if prod > _RESCALE_HI or prod < _RESCALE_LO:
-            acc += math.log(prod)
-            prod = 1.0
-        ukk = math.sqrt(d)
-        P[k, k] = ukk
-        inv = 1.0 / ukk
-        for j in range(k + 1, n):
-            P[k, j] *= inv
-        for i in range(k + 1, n):
-            uki = P[k, i]
-            for j in range(i, n):
-                P[i, j] -= uki * P[k, j]
-    return True, acc + math.log(prod)
 
 
 @njit
@@ -100,31 +55,6 @@ def _support(W: np.ndarray, c: int, F: np.ndarray, m: int, S: np.ndarray, r: np.
 
 
 @njit
-def _factor_M(B: np.ndarray, S: np.ndarray, r: np.ndarray, s: int, P: np.ndarray,
-              y: np.ndarray) -> tuple[float, float]:
-    """Cholesky UᵀU of M = I + diag(r) B_SS diag(r) into P (upper); y = U⁻ᵀ r.
-    Returns (log det M, rᵀ M⁻¹ r); (nan, nan) if M is not PD (B not SPD)."""
-    for i in range(s):
-        bi = S[i]
-        ri = r[i]
-        for j in range(i, s):
-            P[i, j] = ri * B[bi, S[j]] * r[j]
-        P[i, i] += 1.0
-    ok, ld = _chol(P, s)
-    if not ok:
-        return math.nan, math.nan
-    q = 0.0
-    for i in range(s):
-        t = r[i]
-        for k in range(i):
-            t -= P[k, i] * y[k]
-        t /= P[i, i]
-        y[i] = t
-        q += t * t
-    return ld, q
-
-
-@njit
 def _gain_reuse(W: np.ndarray, wa: np.ndarray, B: np.ndarray, F: np.ndarray, m: int, c: int,
                 S: np.ndarray, r: np.ndarray, P: np.ndarray, y: np.ndarray) -> float:
     """Alg. 3 exact gain of adding universe node c to the free set F[:m] (inverse B):
@@ -133,7 +63,7 @@ def _gain_reuse(W: np.ndarray, wa: np.ndarray, B: np.ndarray, F: np.ndarray, m: 
     w = wa[c]
     if s == 0:
         return math.log(w) if w > 0.0 else -math.inf
-    ld, q = _factor_M(B, S, r, s, P, y)
+    ld, q = factor_m(B, S, r, s, P, y)
     t = w + q
     if not t > 0.0 or math.isnan(ld):
         return -math.inf
@@ -156,7 +86,7 @@ def _gain_direct(W: np.ndarray, wa: np.ndarray, F: np.ndarray, m: int, c: int, l
             deg += x
             P[i, j] = -x
         P[i, i] = deg
-    ok, ld = _chol(P, n)
+    ok, ld = chol(P, n)
     if not ok:
         return -math.inf
     return ld - ld_parent
@@ -174,7 +104,7 @@ def _grow_inverse(B: np.ndarray, m: int, W: np.ndarray, wa: np.ndarray, F: np.nd
     w = wa[c]
     q = 0.0
     if s > 0:
-        _factor_M(B, S, r, s, P, y)
+        factor_m(B, S, r, s, P, y)
         for i in range(s):
             bi = S[i]
             ri = r[i]
@@ -407,188 +337,6 @@ def grow_kernel(W: np.ndarray, wa: np.ndarray, n_base: int, B0: np.ndarray, ld0:
         best_n = 1
         best_set[0] = single_c
     return best_set[:best_n].copy(), best_ld, n_evals, max_err
-
-
-@njit
-def _spd_inverse(A: np.ndarray, m: int, out: np.ndarray, U: np.ndarray) -> bool:
-    """out[:m, :m] = A[:m, :m]⁻¹ via Cholesky A = UᵀU (U work buffer), row-oriented solves
-    Uᵀ Y = I then U X = Y; the result is symmetrised. False if A is not PD."""
-    for i in range(m):
-        for j in range(i, m):
-            U[i, j] = A[i, j]
-    ok, _ = _chol(U, m)
-    if not ok:
-        return False
-    for i in range(m):
-        for j in range(m):
-            out[i, j] = 1.0 if i == j else 0.0
-        for k in range(i):
-            uki = U[k, i]
-            for j in range(m):
-                out[i, j] -= uki * out[k, j]
-        inv = 1.0 / U[i, i]
-        for j in range(m):
-            out[i, j] *= inv
-    for i in range(m - 1, -1, -1):
-        for k in range(i + 1, m):
-            uik = U[i, k]
-            for j in range(m):
-                out[i, j] -= uik * out[k, j]
-        inv = 1.0 / U[i, i]
-        for j in range(m):
-            out[i, j] *= inv
-    for i in range(m):
-        for j in range(i):
-            t = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = t
-            out[j, i] = t
-    return True
-
-
-@njit
-def _anchor_gain(B: np.ndarray, Wfp: np.ndarray, f: int, m: int, S: np.ndarray, r: np.ndarray,
-                 P: np.ndarray, y: np.ndarray) -> float:
-    """log det(A + diag(Wfp[:, f])) − log det A = log det(I + diag(r) B_SS diag(r))."""
-    s = 0
-    for i in range(m):
-        x = Wfp[i, f]
-        if x > 0.0:
-            S[s] = i
-            r[s] = math.sqrt(x)
-            s += 1
-    if s == 0:
-        return 0.0
-    ld, _ = _factor_M(B, S, r, s, P, y)
-    return ld
-
-
-@njit
-def lazy_anchors_kernel(A: np.ndarray, Wfp: np.ndarray, l_f: int
-                        ) -> tuple[np.ndarray, float, int]:
-    """Problem 4 by lazy greedy (greedy.lazy_greedy_anchors, one stale entry at a time):
-    returns (pool indices in the order chosen, total gain, number of gain evaluations)."""
-    m, Pn = Wfp.shape
-    out = np.empty(max(0, min(l_f, Pn)), dtype=np.int64)
-    if l_f <= 0 or Pn == 0 or m == 0:
-        return out[:0].copy(), 0.0, 0
-    A_cur = A.copy()
-    B = np.empty((m, m))
-    L = np.empty((m, m))
-    if not _spd_inverse(A_cur, m, B, L):
-        return out[:0].copy(), -math.inf, 0
-    S = np.empty(m, dtype=np.int64)
-    r = np.empty(m)
-    P = np.empty((m, m))
-    y = np.empty(m)
-    ub = np.empty(Pn)
-    fresh = np.ones(Pn, dtype=np.bool_)
-    alive = np.empty(Pn, dtype=np.bool_)
-    for f in range(Pn):
-        ub[f] = _anchor_gain(B, Wfp, f, m, S, r, P, y)
-        alive[f] = ub[f] > 1e-12
-    n_evals = Pn
-    n = 0
-    total = 0.0
-    while n < l_f:
-        top = -1
-        for f in range(Pn):       # first index among equal upper bounds (stable order)
-            if alive[f] and (top < 0 or ub[f] > ub[top]):
-                top = f
-        if top < 0:
-            break
-        if fresh[top]:
-            out[n] = top
-            n += 1
-            total += ub[top]
-            alive[top] = False
-            for i in range(m):
-                A_cur[i, i] += Wfp[i, top]
-            _spd_inverse(A_cur, m, B, L)
-            fresh[:] = False
-            continue
-        ub[top] = _anchor_gain(B, Wfp, top, m, S, r, P, y)
-        fresh[top] = True
-        n_evals += 1
-        if not ub[top] > 1e-12:
-            alive[top] = False
-    return out[:n].copy(), total, n_evals
-
-
-def lazy_anchors(A: np.ndarray, Wfp: np.ndarray, l_f: int) -> tuple[list[int], float, dict]:
-    """Python entry of lazy_anchors_kernel (same return as greedy.lazy_greedy_anchors)."""
-    ch, total, ne = lazy_anchors_kernel(np.ascontiguousarray(A, dtype=np.float64),
-                                        np.ascontiguousarray(Wfp, dtype=np.float64), int(l_f))
-    return [int(x) for x in ch], float(total), {"n_evals": int(ne), "engine": "numba"}
-
-
-@njit
-def bf_joint_block(W: np.ndarray, wa: np.ndarray, Wfr: np.ndarray, block: np.ndarray, l_f: int
-                   ) -> tuple[float, int, np.ndarray, int]:
-    """Brute force for Problem 1 over the K_loc rows of `block` (N, r) (universe indices):
-    for each row, every K_fixed of size min(l_f, #adjacent anchors) among the anchors (columns
-    of Wfr) adjacent to that row, in lexicographic order, log det by Cholesky. Returns (best
-    log det, its row, its anchor columns (padded with −1), number of evaluated sets); the
-    first strict maximum wins (bruteforce.py's order)."""
-    N, r = block.shape
-    nA = Wfr.shape[1]
-    P = np.empty((r + 1, r + 1))
-    base = np.empty((r, r))
-    adj = np.empty(nA, dtype=np.int64)
-    comb = np.empty(max(l_f, 1), dtype=np.int64)
-    best = -math.inf
-    best_row = -1
-    best_c = -np.ones(max(l_f, 1), dtype=np.int64)
-    count = 0
-    for row in range(N):
-        for i in range(r):                       # Ĩ(K_loc) with k anchored
-            u = block[row, i]
-            deg = wa[u]
-            for j in range(r):
-                x = W[u, block[row, j]]
-                deg += x
-                base[i, j] = -x
-            base[i, i] = deg
-        na = 0
-        for a in range(nA):
-            hit = False
-            for i in range(r):
-                if Wfr[block[row, i], a] > 0.0:
-                    hit = True
-                    break
-            if hit:
-                adj[na] = a
-                na += 1
-        q = min(l_f, na)
-        for t in range(q):
-            comb[t] = t
-        while True:
-            for i in range(r):
-                for j in range(i, r):
-                    P[i, j] = base[i, j]
-                extra = 0.0
-                u = block[row, i]
-                for t in range(q):
-                    extra += Wfr[u, adj[comb[t]]]
-                P[i, i] += extra
-            ok, ld = _chol(P, r)
-            if not ok:
-                ld = -math.inf
-            count += 1
-            if ld > best:
-                best = ld
-                best_row = row
-                best_c[:] = -1
-                for t in range(q):
-                    best_c[t] = adj[comb[t]]
-            t = q - 1                             # next combination (lexicographic)
-            while t >= 0 and comb[t] == na - q + t:
-                t -= 1
-            if t < 0:
-                break
-            comb[t] += 1
-            for t2 in range(t + 1, q):
-                comb[t2] = comb[t2 - 1] + 1
-    return best, best_row, best_c, count
 
 
 @njit
