@@ -78,14 +78,14 @@ def _db(db: Path | None) -> Path:
 def _sweep(args: argparse.Namespace) -> int:
     from adaptslam.paths import results_root
     from evaluation.store import ResultsStore
-    from experiments import runner
+    from experiments import runner, snapshot
     from experiments.sweeps import SWEEPS, get_sweep
 
     if args.snapshot and not args.dry_run:
         import os
         import sys
 
-        snap, rev = runner.export_snapshot(results_root() / "snapshots")
+        snap, rev = snapshot.export_snapshot(results_root() / "snapshots")
         argv = [a for a in sys.argv[1:] if a != "--snapshot"]
         for i, a in enumerate(argv[:-1]):           # paths must survive the chdir
             if a == "--db":
@@ -95,7 +95,7 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"sweep: running from snapshot {snap} (rev {rev[:12]})", flush=True)
         os.chdir(snap)
         os.execve(sys.executable, [sys.executable, "-m", "adaptslam.cli", *argv],
-                  runner.snapshot_env(rev))
+                  snapshot.snapshot_env(rev))
     if args.name == "list":
         for s in SWEEPS.values():
             print(f"{s.name:7s} {len(s.expand()):5d} runs (N={s.trials})  {s.title}")

@@ -9,7 +9,6 @@ report.md, metrics.json).
 
 from __future__ import annotations
 
-import functools
 import os
 import shutil
 import signal
@@ -26,6 +25,7 @@ from typing import Any
 import yaml
 
 from adaptslam.paths import PROJECT_ROOT, atomic_write_text, cache_root
+from experiments.snapshot import code_revision
 from experiments.sweeps import UNLIMITED_MBPS, RunSpec
 
 DEFAULT_TIMEOUT_S = 3600.0
@@ -116,18 +116,6 @@ def spec_config(spec: RunSpec) -> dict[str, Any]:
     return config_from_dict({}, spec_overrides(spec)).to_dict()
 
 
-CODE_REV_ENV = "ADAPTSLAM_CODE_REV"
-
-
-@functools.cache
-def code_revision() -> str | None:
-    """The code the runs execute: $ADAPTSLAM_CODE_REV (set when running from an exported
-    snapshot, which has no .git), else `git rev-parse HEAD` (+dirty) of the project."""
-    from evaluation.store import git_revision
-
-    return os.environ.get(CODE_REV_ENV) or git_revision(PROJECT_ROOT)
-
-
 def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
     """Results-store run row fields for `spec` (columns + extra_json keys)."""
     rev = code_revision()
@@ -135,42 +123,6 @@ def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
             "mode": spec.mode, "trace": spec.trace_name, "seed": spec.seed,
             "spec": spec.spec_dict(), "cell_key": spec.cell_key, "sweep": sweep or spec.sweep,
             "git_rev": rev, "code_rev": rev}
-
-
-def export_snapshot(dest_root: Path) -> tuple[Path, str]:
-    """Export the committed HEAD (`git archive`, no uncommitted edits) to dest_root/<rev12>/
-    (atomic: temp dir + rename; reused if present). Sweeps run from such a snapshot so that
-    concurrent edits to the work tree never mix into a cell. Returns (folder, full rev)."""
-    import io
-    import tarfile
-    import tempfile
-
-    rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
-                         text=True, check=True, timeout=10).stdout.strip()
-    dest = dest_root / rev[:12]
-    if (dest / "adaptslam" / "cli.py").is_file():
-        return dest, rev
-    data = subprocess.run(["git", "archive", "--format=tar", rev], cwd=PROJECT_ROOT,
-                          capture_output=True, check=True, timeout=120).stdout
-    dest_root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{rev[:12]}.", dir=dest_root))
-    try:
-        with tarfile.open(fileobj=io.BytesIO(data)) as tf:
-            tf.extractall(tmp, filter="data")
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-    return dest, rev
-
-
-def snapshot_env(rev: str) -> dict[str, str]:
-    """Environment for a process running from a snapshot: the same data/results folders."""
-    from adaptslam.paths import results_root, shared_root
-
-    return dict(os.environ, ADAPTSLAM_SHARED=str(shared_root()),
-                ADAPTSLAM_CACHE=str(cache_root()), ADAPTSLAM_RESULTS=str(results_root()),
-                **{CODE_REV_ENV: rev})
 
 
 # ------------------------------------------------------------------ planning ------------
