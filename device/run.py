@@ -189,7 +189,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     raw_poses: list[np.ndarray] = []                      # T_w_b as tracked (not re-anchored)
     events: dict[str, int] = {}
     lat: dict[str, list[float]] = {"orb": [], "stereo": [], "track": [], "tracking": [],
-                                   "tracking_cpu": []}
+                                   "tracking_cpu": [], "edge_link": []}
     kf_log: list[dict[str, Any]] = []
     last_t_ns: int | None = None
     vi_init_t: float | None = None
@@ -240,6 +240,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             tel.emit("pose", seq_t, {"frame": i, "t_s": t_ns * 1e-9, "tracked": False,
                                      "T_w_b": np.full(16, np.nan)})
         kf = res.keyframe
+        edge_ms = 0.0
         if kf is not None:
             if imu is not None:
                 if prev_kf is None or res.event == "reinit":
@@ -263,16 +264,21 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                            "covis": {str(a): int(w) for a, w in covis.items()}})
             kf_log_by_id[kf.id] = kf_log[-1]
             if edge_link is not None:       # before local mapping can update its covisibility
+                t_e = time.perf_counter()
                 edge_link.on_keyframe(kf)
+                edge_ms += (time.perf_counter() - t_e) * 1e3
             mapper.submit(kf.id)
             tel.emit("keyframe", seq_t, {"kf_id": kf.id, "t_s": kf.t_ns * 1e-9,
                                          "role": "local", "T_w_b": (kf.T_w_c @ T_C_B).ravel()})
             tel.emit("kf_event", seq_t, {"kf_id": kf.id, "event": "created"})
         if edge_link is not None:
+            t_e = time.perf_counter()
             edge_link.tick(seq_t)
             merged = {int(k): T for k, T in edge_link.poll_map() if k in mp.keyframes}
             if merged:      # poses, newer keyframes and points move together (loop correction)
                 mp.apply_corrections(merged)
+            # time the edge path takes from the tracking loop (an in-process edge: all of it)
+            lat["edge_link"].append(edge_ms + (time.perf_counter() - t_e) * 1e3)
             for kf_id in merged:
                 anchors.add(kf_id)
                 tel.emit("kf_event", seq_t, {"kf_id": kf_id, "event": "on_device"})
