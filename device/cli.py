@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -165,6 +166,8 @@ def _main(args: argparse.Namespace) -> int:
                     c.close()
                 except Exception as e:  # closing must not hide the run's result
                     logging.getLogger(__name__).warning("close failed: %s", e)
+    if telemetry is not None:   # the evaluation logs how many it received
+        print(f"telemetry: {telemetry.emitted} records published", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2, default=float))
     else:

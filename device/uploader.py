@@ -26,9 +26,13 @@ The budget is a token bucket (unused budget carries over, capped at D + the larg
 and nothing is sent while more than one window of bytes is still queued at the sender. The
 upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`); d = the
 encoded message size (its reference poses as of registration; the tokens are charged the bytes
-actually sent). Sent-but-unacked keyframes are excluded; without an ack within
-`retx_s` they become candidates again (the edge dedupes by id, so a resend is never applied
-twice). Acked ids form K_g,edge. A message carries, besides the keyframe's pose, the
+actually sent). Sent-but-unacked keyframes are excluded; without an ack by their deadline
+they become candidates again (the edge dedupes by id, so a resend is never applied twice).
+Deadline = sent + `retx_s` + 2 × (bytes unacked ahead of it + its own) / link rate (oracle
+capacity × share, else the delivery estimate): on a slow link a keyframe's ack legitimately
+takes longer than `retx_s`, and resending it then only queues the same bytes again (Fig. 6
+at foot1 × 0.003 × 0.25: 22 of 36 messages were such resends before). Acked ids form
+K_g,edge. A message carries, besides the keyframe's pose, the
 device's current poses of the sent keyframes the edge will link it to (`_ref_ids`; schema v3),
 read together under the device map's lock (`attach_pose_lock`): the edge's between-factors
 then stay right although merging the edge's map moves the device's world frame.
@@ -225,6 +229,7 @@ class Uploader:
         self._pose_lock: Any = pose_lock if pose_lock is not None else threading.RLock()
         self.acked: set[int] = set()                       # K_g,edge
         self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
+        self._ack_deadline: dict[int, float] = {}          # id -> resend after (self.now())
         self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
         self.map_version = 0
         self._updates: list[tuple[int, np.ndarray]] = []
@@ -348,10 +353,12 @@ class Uploader:
         with self._lock:
             now = self.now()
             for k, (sent_at, _) in list(self.in_flight.items()):
-                if now - sent_at > self.retx_s:
+                if now > self._ack_deadline.get(k, sent_at + self.retx_s):
                     del self.in_flight[k]            # back to candidates
+                    self._ack_deadline.pop(k, None)
                     self.stats.retx_timeouts += 1
             D, cap = self._budget()
+            rate = cap * self.share / 8.0 if cap else self._rate   # B/s on self.now()'s clock
             max_msg = max(self._sizes.values(), default=0)
             if self.kf_fraction is None:
                 self._tokens = min(self._tokens + D, D + max_msg)
@@ -380,6 +387,12 @@ class Uploader:
                     if not self.ep.send(keys.kf_up(self.dev), data):
                         self.stats.queue_full += 1
                         break
+                    # the ack cannot come before the bytes sent earlier and still unacked
+                    # (queued here, in TCP or at the bottleneck) and these have crossed the
+                    # link: a resend sooner only duplicates bytes on a reliable transport
+                    ahead = sum(b for _, b in self.in_flight.values())
+                    self._ack_deadline[c] = now + self.retx_s + (
+                        2.0 * (ahead + len(data)) / rate if rate else 0.0)
                     self.in_flight[c] = (now, len(data))
                     sent_ids.add(c)
                     if c in self._ever_sent:
@@ -445,6 +458,7 @@ class Uploader:
                 self.acked.add(k)
                 self.stats.acks += 1
                 sent = self.in_flight.pop(k, None)
+                self._ack_deadline.pop(k, None)
                 if sent is not None:
                     self.tel.emit("latency", self._now, {"stage": "link_transfer", "kf_id": k,
                                                          "ms": (now - sent[0]) * 1e3})

@@ -25,6 +25,7 @@ from adaptslam.paths import atomic_write_text
 from evaluation.metrics import MalformedLog, write_jsonl
 
 log = logging.getLogger(__name__)
+PROGRESS_LOG_S = 30.0                     # wait_runs logs a progress line this often
 
 
 class Collector:
@@ -161,15 +162,27 @@ class Collector:
                 self._records.clear()
         return res
 
+    def progress(self) -> str:
+        """One line: records received, by kind, malformed, runs started / ended."""
+        with self._lock:
+            kinds = " ".join(f"{k}={v}" for k, v in sorted(self.by_kind.items()))
+            started = len(self._start_index)
+        return (f"telemetry: {self.received} received ({kinds}), {self.malformed.count} "
+                f"malformed, runs started {started}, ended {len(self.results)}")
+
     def wait_runs(self, n: int, timeout_s: float | None = None) -> list[dict[str, Any]]:
         """Block until `n` device runs ended (evaluating each), or the timeout passes; runs
         that started but did not end by then are evaluated as incomplete."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         done: list[dict[str, Any]] = []
+        next_log = time.monotonic() + PROGRESS_LOG_S
         while len(done) < n:
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 break
+            if time.monotonic() >= next_log:
+                next_log += PROGRESS_LOG_S
+                log.info("%s", self.progress())
             try:
                 dev, payload = self._ended.get(timeout=min(left, 0.5) if left else 0.5)
             except queue.Empty:

@@ -160,3 +160,39 @@ def test_silent_device_is_freed() -> None:
     link.link.advance(t + 6.0)          # the device stops ticking: no heartbeats any more
     link.edge.tick(t + 6.0)
     assert "dev0" not in link.edge.maps and link.edge.snapshot()["devices_freed"] == 1
+
+
+def test_slow_link_resends_nothing_still_crossing_it() -> None:
+    """A keyframe's ack cannot come before the bytes ahead of it and its own have crossed the
+    link: with 0.2 Mbit/s for SLAM (≈ 1.6 s per keyframe) and retx_s = 0.5 s, the old fixed
+    timeout resent most messages (bytes queued twice); the deadline scaled by the link rate
+    resends none, and every keyframe still arrives exactly once."""
+    kfs = micro_keyframes()
+    link = InProcEdgeLink(micro_camera(), up=_const(4.0), share=0.05, budget="oracle")
+    link.uploader.retx_s = 0.5
+    _play(link, kfs, dt_kf=1.0, tail_s=40.0)
+    _assert_complete(link, len(kfs))
+    up = link.uploader.stats
+    assert up.resent == 0 and up.retx_timeouts == 0, (up.resent, up.retx_timeouts)
+    assert link.edge.snapshot()["duplicates"] == 0
+
+
+def test_unacked_keyframe_is_resent_after_its_deadline() -> None:
+    """The deadline is finite: a message the edge never received (dropped on the link side)
+    becomes a candidate again and is resent, then acked."""
+    kfs = micro_keyframes()[:3]
+    link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, budget="oracle")
+    link.uploader.retx_s = 0.5
+    dropped: list[int] = []
+    real_send = link.uploader.ep.send
+
+    def lossy_send(key: str, data: bytes) -> bool:     # swallow the first keyframe message
+        if key == keys.kf_up("dev0") and not dropped:
+            dropped.append(len(data))
+            return True
+        return real_send(key, data)
+
+    link.uploader.ep.send = lossy_send                 # type: ignore[method-assign]
+    _play(link, kfs, dt_kf=1.0, tail_s=20.0)
+    _assert_complete(link, len(kfs))
+    assert dropped and link.uploader.stats.resent >= 1
