@@ -160,6 +160,8 @@ def _main(args: argparse.Namespace) -> int:
         if link is not None and hasattr(link, "write_global_map"):
             _global_map(link, out, rect.T_B_C0rect, seq.groundtruth, cfg.run.mode, summary)
     finally:
+        if telemetry is not None:
+            telemetry.linger()          # the run's end record leaves before the sessions close
         for c in [link, *closers]:
             if c is not None and hasattr(c, "close"):
                 try:

@@ -184,7 +184,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                     skip_images=fcache.has if fcache is not None else None)
     tel.emit("run", 0.0, {"event": "start", "config": cfg.to_dict(), "sequence": seq.name,
                           "policy": run.policy, "mode": run.mode, "trace": cfg.link.up_trace,
-                          "scale": cfg.link.time_scale})
+                          "scale": cfg.link.time_scale, "out_dir": str(out_dir)})
     rel_poses: list[tuple[int, int, np.ndarray]] = []     # (t_ns, ref kf, T_ref_c)
     raw_poses: list[np.ndarray] = []                      # T_w_b as tracked (not re-anchored)
     events: dict[str, int] = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -144,6 +145,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     col = Collector(session, root, db=_default_db(args.db, root), rrd=not args.no_rrd,
                     live=live).start()
     logging.info("listening on telemetry/** (listen=%s connect=%s)", args.listen, args.connect)
+    # `docker stop` / kill: evaluate what arrived (a run without its end event: incomplete)
+    signal.signal(signal.SIGTERM, lambda *_: col.request_stop())
     try:
         if args.until_run_end:
             done = col.wait_runs(args.expect_devices, args.timeout)

@@ -47,6 +47,7 @@ class Collector:
         self._sub: Any = None
         self.results: list[dict[str, Any]] = []
         self._last_warn = 0.0
+        self._stop = threading.Event()           # request_stop(): wait_runs returns early
 
     def start(self) -> Collector:
         self._sub = self.session.declare_subscriber(self.key, self._on_sample)
@@ -144,7 +145,7 @@ class Collector:
         write_jsonl(out / "telemetry.jsonl", records)
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, default=str))
         run_dir = out
-        dev_dir = end.get("out_dir")
+        dev_dir = end.get("out_dir") or start.get("out_dir")
         if isinstance(dev_dir, str) and (Path(dev_dir) / "trajectory.txt").is_file():
             run_dir = Path(dev_dir)        # same filesystem: use the device's trajectory.txt
         res = write_run_report(run_dir, out_dir=out, db=self.db, records=records,
@@ -162,6 +163,11 @@ class Collector:
                 self._records.clear()
         return res
 
+    def request_stop(self) -> None:
+        """Make wait_runs stop waiting (e.g. on SIGTERM): runs that started but did not end
+        are evaluated as incomplete with every record received, none dropped."""
+        self._stop.set()
+
     def progress(self) -> str:
         """One line: records received, by kind, malformed, runs started / ended."""
         with self._lock:
@@ -178,7 +184,7 @@ class Collector:
         next_log = time.monotonic() + PROGRESS_LOG_S
         while len(done) < n:
             left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
+            if (left is not None and left <= 0) or self._stop.is_set():
                 break
             if time.monotonic() >= next_log:
                 next_log += PROGRESS_LOG_S

@@ -336,7 +336,10 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> dict[str, Any]:
             time.sleep(1.0)
         else:
             if not args.probe:
-                failure = f"the evaluation did not finish within {args.eval_grace:.0f} s"
+                failure = (f"the evaluation got no run end within {args.eval_grace:.0f} s of "
+                           "the device's exit; stopped (SIGTERM), it evaluated the run as "
+                           "incomplete from the records it had")
+                stack.compose("stop", "-t", "60", "evaluation", check=False, timeout=120)
         counters = netem_counters(stack) or counters
         stack.compose("stop", "-t", "15", "edge", "netem", check=False, timeout=120)
         stack.observe()

@@ -141,3 +141,50 @@ def test_evaluate_cli_exits_after_run_end(tmp_path: Path) -> None:
     runs = [d for d in tmp_path.iterdir() if d.is_dir()]
     assert len(runs) == 1 and (runs[0] / "report.md").is_file()
     assert (tmp_path / "results.sqlite").is_file()
+
+
+def test_evaluate_cli_on_sigterm_evaluates_a_run_that_never_ended(tmp_path: Path) -> None:
+    """The run's end record never arrives (the device's session died first): `docker stop`
+    (SIGTERM) makes the evaluation write the run as incomplete from every record it got,
+    instead of waiting out its timeout and being killed with nothing written."""
+    import signal
+    import subprocess
+    import sys
+
+    from wire.telemetry import ZenohTelemetrySink
+
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    exe = Path(sys.executable).with_name("adaptslam")
+    proc = subprocess.Popen([str(exe), "evaluate", "--listen", ep, "--out", str(tmp_path),
+                             "--until-run-end", "--timeout", "600", "--no-rrd"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        session = open_session([], [ep])
+        sink = ZenohTelemetrySink(session, "device", "dev0")
+        probe = session.declare_publisher(keys.telemetry("device", "dev0", "run"))
+        deadline = time.monotonic() + 20
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        gt = euroc_groundtruth("V1_01_easy")
+        recs = [r for r in synthetic_telemetry(gt, duration_s=3.0, seed=3) if r.role == "device"
+                and not (r.kind == "run" and r.payload.get("event") == "end")]
+        for r in recs:
+            sink.emit(r.kind, r.seq_time_s, r.payload)
+            time.sleep(0.0005)
+        sink.linger(0.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+        session.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert time.monotonic() - t0 < 30, "SIGTERM did not end the wait"
+    assert "incomplete" in out, out
+    runs = [d for d in tmp_path.iterdir() if d.is_dir()]
+    assert len(runs) == 1 and (runs[0] / "report.md").is_file(), out
+    n_poses = sum(1 for r in recs if r.kind == "pose")
+    lines = (runs[0] / "telemetry.jsonl").read_text().splitlines()
+    # every pose that arrived is in the run (telemetry is DROP: loopback may lose a few)
+    assert sum('"pose"' in ln for ln in lines) >= 0.95 * n_poses

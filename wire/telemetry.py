@@ -16,6 +16,9 @@ import numpy as np
 from wire import keys
 from wire.schemas import Telemetry, decode_telemetry, encode_telemetry
 
+RELIABLE_KINDS = frozenset({"run"})   # published BLOCK + RELIABLE (all others DROP + express)
+LINGER_S = 1.0                        # linger(): time for the last records to leave
+
 
 class TelemetrySink(Protocol):
     """Anything telemetry can be emitted to."""
@@ -66,7 +69,9 @@ class ListSink:
 
 
 class ZenohTelemetrySink:
-    """Publishes telemetry on `telemetry/<role>/<dev>/<kind>` with DROP + express."""
+    """Publishes telemetry on `telemetry/<role>/<dev>/<kind>` with DROP + express, except the
+    RELIABLE_KINDS (a run's start/end), which are BLOCK + RELIABLE: a lost end left the
+    evaluation waiting for a run that had finished (Fig. 6, 1 run of 3 at 0.25×)."""
 
     def __init__(self, session: Any, role: str, device_id: str):
         self._session, self.role = session, role
@@ -77,7 +82,7 @@ class ZenohTelemetrySink:
 
     def emit(self, kind: str, seq_time_s: float, payload: dict[str, Any]) -> None:
         """Encode and publish (never blocks on congestion: DROP)."""
-        from wire.session import telemetry_publisher
+        from wire.session import bulk_publisher, telemetry_publisher
 
         t = Telemetry(self.role, self.device_id, kind, float(seq_time_s), time.time(),
                       plain(payload))
@@ -85,11 +90,19 @@ class ZenohTelemetrySink:
         with self._lock:
             pub = self._pubs.get(kind)
             if pub is None:
-                pub = telemetry_publisher(self._session, keys.telemetry(self.role,
-                                                                         self.device_id, kind))
+                key = keys.telemetry(self.role, self.device_id, kind)
+                # a run's start/end delimit it for the evaluation: never dropped
+                pub = (bulk_publisher(self._session, key) if kind in RELIABLE_KINDS
+                       else telemetry_publisher(self._session, key))
                 self._pubs[kind] = pub
             pub.put(data)
             self.emitted += 1
+
+    def linger(self, seconds: float = LINGER_S) -> None:
+        """Give the records already put time to leave before the session is closed (a put
+        only queues; closing the session right after it may discard the queue)."""
+        if self.emitted:
+            time.sleep(seconds)
 
     def close(self) -> None:
         """Undeclare the publishers (the session stays open; its owner closes it)."""
