@@ -263,10 +263,14 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     if extra:
         head += " device ATE [m] | KFs on edge |"
     L += [head, "|" + "---|" * (17 if extra else 15)]
-    defined = [s.policy for s in sweep.expand(trials=1)]
-    order = {p: i for i, p in enumerate(dict.fromkeys(defined))}
+    defined = sweep.expand(trials=1)
+    order = {p: i for i, p in enumerate(dict.fromkeys(s.policy for s in defined))}
+    # cells in the sweep's own order (e.g. unlimited, 160, 80, 40, 20 Mbit/s), not by text
+    cell_order = {c: i for i, c in enumerate(dict.fromkeys(
+        _cell_of(s.spec_dict(), ()) for s in defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
-    for key in sorted(cells, key=lambda k: (k[:-1], order.get(k[-1], 99))):
+    for key in sorted(cells, key=lambda k: (cell_order.get(k[:-1], len(cell_order)), k[:-1],
+                                            order.get(k[-1], 99))):
         rs = cells[key]
         s = rs[0]["spec"]
         ok = [float(r["metrics"][metric]) for r in rs if r["status"] == "complete"
