@@ -153,3 +153,27 @@ def plot_latency_by_policy(path: Path, rows: Mapping[str, tuple[float, float]],
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     return _save(fig, path)
+
+
+def plot_ate_vs_constraint(path: Path, series: Mapping[str, Mapping[str, Sequence[float]]],
+                           order: Sequence[str], title: str, xlabel: str) -> Path:
+    """Fig. 5 layout: RMS ATE (m) per constraint (x, categorical in `order`, e.g. unlimited
+    → 20 Mbit/s), one line per policy through the trial means, every trial as a dot."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(5.5, 1.3 * len(order) + 2), 4))
+    x = {c: i for i, c in enumerate(order)}
+    n = max(len(series), 1)
+    for j, (policy, by_c) in enumerate(series.items()):
+        off = (j - (n - 1) / 2) * 0.06                 # dodge: dots of policies apart
+        cs = [c for c in order if len(by_c.get(c, ()))]
+        ax.plot([x[c] + off for c in cs], [float(np.mean(by_c[c])) for c in cs], "-o",
+                label=policy, ms=5)
+        for c in cs:
+            ax.plot(np.full(len(by_c[c]), x[c] + off), by_c[c], ".", color="0.4", ms=3)
+    ax.set_xticks(range(len(order)), list(order))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("RMS ATE [m]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    _legend(ax, loc="best")
+    return _save(fig, path)

@@ -269,6 +269,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     cell_order = {c: i for i, c in enumerate(dict.fromkeys(
         _cell_of(s.spec_dict(), ()) for s in defined))}
     panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
+    by_constraint: dict[str, dict[str, list[float]]] = {}     # policy → constraint → ATEs
+    cons_order: list[str] = []
     for key in sorted(cells, key=lambda k: (cell_order.get(k[:-1], len(cell_order)), k[:-1],
                                             order.get(k[-1], 99))):
         rs = cells[key]
@@ -292,6 +294,9 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                     f"{_mean_of(rs, 'global_map_keyframes', 0)} |" if extra else ""))
         if ok:
             panels[_panel(sweep, s)][s["policy"]] = ok
+            by_constraint.setdefault(s["policy"], {})[cons] = ok
+            if cons not in cons_order:
+                cons_order.append(cons)
     if sweep.name == "table1":
         L += ["", "Split per keyframe (mean over runs of the per-run mean, ms): policy — "
               "selection / local BA: " + ", ".join(
@@ -317,6 +322,14 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             plots.plot_ate_by_policy(out_dir / img_rel / name, groups,
                                      f"{sweep.name} {panel}: RMS {what or 'ATE'} over trials")
         files.append(f"{img_rel}/{name}")
+    if sweep.name in ("fig5", "fig6") and len(cons_order) > 1:
+        name = f"{sweep.name}{tag}_ate_vs_{'trace' if sweep.name == 'fig6' else 'bandwidth'}.png"
+        plots.plot_ate_vs_constraint(
+            out_dir / img_rel / name, by_constraint, cons_order,
+            f"{sweep.name}: RMS {what or 'ATE'} (mean line, trials as dots)",
+            "4G trace" if sweep.name == "fig6" else "link capacity (SLAM share "
+            f"{sweep.share:g})")
+        files.insert(0, f"{img_rel}/{name}")
     if files:
         L += [""] + [f"![{f}]({f})" for f in files]
     L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
