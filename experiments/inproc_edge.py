@@ -4,10 +4,21 @@ Composes wire.inproc.InProcLink (uplink/downlink traces × share, base delay) + 
 (clocked by the link's sequence time) + device.uploader.Uploader into one EdgeLink, so the
 device loop and sweeps run the full offload path without containers. (device and edge never
 import each other; this module is the meeting point.)
+
+`threaded=True` (paced runs, `from_config` with run.realtime): the link and the edge advance in
+a worker thread to the newest time the device's `tick` announced, so the edge's work (iSAM2,
+loop verification) runs beside tracking as on the edge's own machine instead of inside the
+tracking loop — there it took 16–22 s of an 85 s V102 run (p99 0.26–0.45 s, max 1.9 s per
+frame) and made the player drop frames. The thread still shares this machine's 2 cores and
+the GIL (GTSAM holds it), which a separate edge host would not: `summary()["edge_thread"]`
+reports the worker's busy time and its largest lag behind the device.
 """
 
 from __future__ import annotations
 
+import logging
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +29,8 @@ from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore
 from wire.inproc import InProcLink
 from wire.telemetry import NullSink, TelemetrySink
+
+log = logging.getLogger(__name__)
 
 
 def load_link_traces(cfg: Any) -> tuple[Any, Any]:
@@ -42,7 +55,14 @@ class InProcEdgeLink:
                  store_path: str | Path | None = None, edge_params: EdgeParams | None = None,
                  telemetry: TelemetrySink | None = None,
                  edge_telemetry: TelemetrySink | None = None, t0_s: float = 0.0,
-                 kf_fraction: float | None = None):
+                 kf_fraction: float | None = None, threaded: bool = False):
+        self._lock = threading.Lock()          # link + edge + uploader windows, one at a time
+        self._cv = threading.Condition()
+        self._threaded, self._worker = threaded, None
+        self._target: float | None = None      # newest time tick() announced (threaded)
+        self._done: float | None = None        # time the worker has advanced to
+        self._stopped = False
+        self._busy_s, self._ticks, self._max_lag_s, self._errors = 0.0, 0, 0.0, 0
         self.link = InProcLink(up, down, share=share, delay_s=delay_s, t0_s=t0_s)
         self.store = EdgeStore(store_path) if store_path else None
         self.edge = EdgeService(self.link.edge, self.store, edge_params,
@@ -64,7 +84,7 @@ class InProcEdgeLink:
                    budget=cfg.upload.budget, policy_name=cfg.upload.policy,
                    selection_cfg=cfg.selection, inertial=cfg.run.mode == "stereo-inertial",
                    device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry,
-                   kf_fraction=cfg.upload.kf_fraction)
+                   kf_fraction=cfg.upload.kf_fraction, threaded=bool(cfg.run.realtime))
 
     def attach_pose_lock(self, lock: Any) -> None:
         """See device.uploader.Uploader.attach_pose_lock."""
@@ -83,10 +103,55 @@ class InProcEdgeLink:
         self.uploader.on_keyframe_removed(kf_id)
 
     def tick(self, seq_time_s: float) -> None:
-        """Deliver due messages, run the edge's periodic work, then the upload window."""
-        self.link.advance(seq_time_s)
-        self.edge.tick(seq_time_s)
-        self.uploader.tick(seq_time_s)
+        """Deliver due messages, run the edge's periodic work, then the upload window (now,
+        or — threaded — in the worker, which coalesces ticks it has not reached yet)."""
+        if not self._threaded or self._stopped:
+            self._advance(seq_time_s)
+            return
+        with self._cv:
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._run, name="inproc-edge",
+                                                daemon=True)
+                self._worker.start()
+            self._target = max(seq_time_s, self._target or seq_time_s)
+            if self._done is not None:
+                self._max_lag_s = max(self._max_lag_s, self._target - self._done)
+            self._cv.notify()
+
+    def _advance(self, t: float) -> None:
+        with self._lock:
+            t0 = time.perf_counter()
+            self.link.advance(t)
+            self.edge.tick(t)
+            self.uploader.tick(t)
+            self._busy_s += time.perf_counter() - t0
+            self._ticks += 1
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._stopped and (self._target is None or self._target == self._done):
+                    self._cv.wait()
+                t = self._target
+                if t is None or t == self._done:      # stopped with nothing left
+                    return
+            try:
+                self._advance(t)
+            except Exception as e:  # the edge must not die silently: log, count, go on
+                self._errors += 1
+                log.warning("in-process edge tick at %.3f s failed: %s", t, e)
+            with self._cv:
+                self._done = t
+
+    def stop_worker(self) -> None:
+        """Threaded: let the worker reach the last announced time, then stop it; ticks run
+        inline from here on (drain, settle, the end-of-run global map)."""
+        with self._cv:
+            self._stopped = True
+            self._cv.notify()
+            w = self._worker
+        if w is not None:
+            w.join()
 
     def poll_map(self) -> list[tuple[int, np.ndarray]]:
         """Merged optimised poses since the last poll."""
@@ -94,6 +159,7 @@ class InProcEdgeLink:
 
     def drain(self, until_s: float, step_s: float = 0.1) -> None:
         """Keep ticking (no new keyframes) until `until_s`, e.g. after the sequence ends."""
+        self.stop_worker()
         t = self.link.now
         while t < until_s:
             t = min(until_s, t + step_s)
@@ -103,6 +169,7 @@ class InProcEdgeLink:
         """After the sequence: tick (no new keyframes) through one more upload window (the
         keyframes created since the last window get their turn under the budget), then until
         no upload is in flight, at most `max_s` seconds of link time; returns the time spent."""
+        self.stop_worker()
         t0 = t = self.link.now
         first = min(max_s, self.uploader.window_s + step_s)
         while t < t0 + first or (self.uploader.in_flight and t < t0 + max_s):
@@ -130,10 +197,17 @@ class InProcEdgeLink:
         return info
 
     def summary(self) -> dict[str, Any]:
-        """Uploader summary + edge counters."""
-        return {"uploader": self.uploader.summary(), "edge": self.edge.snapshot()}
+        """Uploader summary + edge counters (+ the worker's busy time and largest lag, s)."""
+        with self._lock:
+            out = {"uploader": self.uploader.summary(), "edge": self.edge.snapshot()}
+            out["edge_thread"] = {"threaded": self._threaded, "ticks": self._ticks,
+                                  "busy_s": round(self._busy_s, 3),
+                                  "max_lag_s": round(self._max_lag_s, 3),
+                                  "errors": self._errors}
+            return out
 
     def close(self) -> None:
-        """Close the store."""
+        """Stop the worker, close the store."""
+        self.stop_worker()
         if self.store is not None:
             self.store.close()

@@ -72,3 +72,23 @@ def test_device_cli_with_zenoh_edge(tmp_path) -> None:
     finally:
         edge.terminate()
         edge.wait(10)
+
+
+def test_paced_device_runs_the_inproc_edge_beside_tracking(tmp_path) -> None:
+    """run.realtime: the in-process edge advances in its own thread (the tracking loop only
+    announces the time), and after the run every keyframe is still on the edge and merged."""
+    cfg = load_config(None, ["run.sequence=euroc-micro", "run.edge=inproc",
+                             "run.realtime=true", "run.max_frames=40", "link.share=0.01"])
+    seq = load_sequence(cfg.run.sequence)
+    cam, _ = camera_of(seq)
+    link = InProcEdgeLink.from_config(cfg, CameraInfo.from_camera(cam))
+    summary = run_device(cfg, tmp_path, link, None, sequence=seq)
+    link.drain(link.link.now + 10.0)
+    th = link.summary()["edge_thread"]
+    assert th["threaded"] and th["ticks"] > 0 and th["errors"] == 0
+    assert link._worker is not None and not link._worker.is_alive()    # stopped by drain
+    up = link.uploader
+    assert len(up.acked) == summary["keyframes"] and not up.in_flight
+    assert set(up.edge_poses) == set(up.acked)
+    # the loop's edge calls are announcements now: the work is the worker's
+    assert summary["latency_ms"]["edge_link"]["p99"] < 20.0, summary["latency_ms"]["edge_link"]
