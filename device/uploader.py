@@ -28,10 +28,11 @@ upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`)
 encoded message size (its reference poses as of registration; the tokens are charged the bytes
 actually sent). Sent-but-unacked keyframes are excluded; without an ack by their deadline
 they become candidates again (the edge dedupes by id, so a resend is never applied twice).
-Deadline = sent + `retx_s` + 2 × (bytes unacked ahead of it + its own) / link rate (oracle
-capacity × share, else the delivery estimate): on a slow link a keyframe's ack legitimately
-takes longer than `retx_s`, and resending it then only queues the same bytes again (Fig. 6
-at foot1 × 0.003 × 0.25: 22 of 36 messages were such resends before). Acked ids form
+Deadline = max(sent, last ack) + `retx_s` + 2 × size / the slowest link rate of the last 10
+windows (oracle capacity × share, else the delivery estimate): on a slow, fluctuating link a
+keyframe's ack legitimately takes longer than `retx_s`, and resending it then only queues the
+same bytes again (Fig. 6 at foot1 × 0.003 × 0.25: 22 of 36 messages were such resends with a
+fixed 5 s, 13 of 35 with a deadline from the rate at send time). Acked ids form
 K_g,edge. A message carries, besides the keyframe's pose, the
 device's current poses of the sent keyframes the edge will link it to (`_ref_ids`; schema v3),
 read together under the device map's lock (`attach_pose_lock`): the edge's between-factors
@@ -46,6 +47,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -229,7 +231,7 @@ class Uploader:
         self._pose_lock: Any = pose_lock if pose_lock is not None else threading.RLock()
         self.acked: set[int] = set()                       # K_g,edge
         self.in_flight: dict[int, tuple[float, int]] = {}  # id -> (sent at, bytes)
-        self._ack_deadline: dict[int, float] = {}          # id -> resend after (self.now())
+        self._recent_rates: deque[float] = deque(maxlen=10)   # link B/s of recent windows
         self.edge_poses: dict[int, np.ndarray] = {}        # K_g,user
         self.map_version = 0
         self._updates: list[tuple[int, np.ndarray]] = []
@@ -352,13 +354,14 @@ class Uploader:
     def _window(self, t: float) -> None:
         with self._lock:
             now = self.now()
-            for k, (sent_at, _) in list(self.in_flight.items()):
-                if now > self._ack_deadline.get(k, sent_at + self.retx_s):
-                    del self.in_flight[k]            # back to candidates
-                    self._ack_deadline.pop(k, None)
-                    self.stats.retx_timeouts += 1
             D, cap = self._budget()
             rate = cap * self.share / 8.0 if cap else self._rate   # B/s on self.now()'s clock
+            if rate:
+                self._recent_rates.append(rate)
+            for k, (sent_at, size) in list(self.in_flight.items()):
+                if now > self._resend_after(sent_at, size):
+                    del self.in_flight[k]            # back to candidates
+                    self.stats.retx_timeouts += 1
             max_msg = max(self._sizes.values(), default=0)
             if self.kf_fraction is None:
                 self._tokens = min(self._tokens + D, D + max_msg)
@@ -387,12 +390,6 @@ class Uploader:
                     if not self.ep.send(keys.kf_up(self.dev), data):
                         self.stats.queue_full += 1
                         break
-                    # the ack cannot come before the bytes sent earlier and still unacked
-                    # (queued here, in TCP or at the bottleneck) and these have crossed the
-                    # link: a resend sooner only duplicates bytes on a reliable transport
-                    ahead = sum(b for _, b in self.in_flight.values())
-                    self._ack_deadline[c] = now + self.retx_s + (
-                        2.0 * (ahead + len(data)) / rate if rate else 0.0)
                     self.in_flight[c] = (now, len(data))
                     sent_ids.add(c)
                     if c in self._ever_sent:
@@ -416,6 +413,16 @@ class Uploader:
             if cap is not None:
                 self.tel.emit("capacity", t, {"direction": "up", "bps": cap})
             self._heartbeat(t)
+
+    def _resend_after(self, sent_at: float, size: int) -> float:
+        """When an unacked message becomes a candidate again: `retx_s` plus twice its
+        transfer time at the slowest link rate of the last windows, counted from its send or
+        from the last ack, whichever is later. The transport is reliable and in order, so
+        while acks keep arriving the messages ahead of it are still crossing the link, and a
+        resend would only queue the same bytes again."""
+        slow = min(self._recent_rates) if self._recent_rates else None
+        ref = max(sent_at, self._last_ack_t) if self._last_ack_t is not None else sent_at
+        return ref + self.retx_s + (2.0 * size / slow if slow else 0.0)
 
     def _imu_to_uploaded(self, kf_id: int, uploaded: set[int]) -> ImuDelta | None:
         """kf_id's IMU delta re-based on the previous uploaded keyframe (composing the deltas
@@ -458,7 +465,6 @@ class Uploader:
                 self.acked.add(k)
                 self.stats.acks += 1
                 sent = self.in_flight.pop(k, None)
-                self._ack_deadline.pop(k, None)
                 if sent is not None:
                     self.tel.emit("latency", self._now, {"stage": "link_transfer", "kf_id": k,
                                                          "ms": (now - sent[0]) * 1e3})

@@ -196,3 +196,17 @@ def test_unacked_keyframe_is_resent_after_its_deadline() -> None:
     _play(link, kfs, dt_kf=1.0, tail_s=20.0)
     _assert_complete(link, len(kfs))
     assert dropped and link.uploader.stats.resent >= 1
+
+
+def test_capacity_drop_does_not_trigger_resends() -> None:
+    """The budget of a fast window lets several keyframes go; then the capacity falls 40× and
+    they take seconds each. Their deadlines follow the slowest recent rate and restart at
+    every ack, so nothing is resent while they cross (a deadline fixed at send time from the
+    fast rate resent them)."""
+    kfs = micro_keyframes()
+    trace = Trace(np.array([2.0, 20.0]), np.array([40e6, 1e6]), loop=True)
+    link = InProcEdgeLink(micro_camera(), up=trace, share=0.05, budget="oracle")
+    link.uploader.retx_s = 0.5
+    _play(link, kfs, dt_kf=1.0, tail_s=60.0)
+    _assert_complete(link, len(kfs))
+    assert link.uploader.stats.resent == 0, link.uploader.stats.resent
