@@ -275,8 +275,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             t_e = time.perf_counter()
             edge_link.tick(seq_t)
             merged = {int(k): T for k, T in edge_link.poll_map() if k in mp.keyframes}
-            if merged:      # poses, newer keyframes and points move together (loop correction)
-                mp.apply_corrections(merged)
+            if merged:      # poses, device-only keyframes and points move together
+                mp.apply_corrections(merged, on_edge=anchors | set(merged))
             # time the edge path takes from the tracking loop (an in-process edge: all of it)
             lat["edge_link"].append(edge_ms + (time.perf_counter() - t_e) * 1e3)
             for kf_id in merged:

@@ -152,6 +152,16 @@ def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(D[:3, 3])), float(np.linalg.norm(so3_log(D[:3, :3])))
 
 
+def se3_interpolate(T_a: np.ndarray, T_b: np.ndarray, f: float) -> np.ndarray:
+    """The pose a fraction f ∈ [0, 1] of the way from T_a to T_b: T_a · (rotation f·log R_ab,
+    translation f·t_ab) with T_ab = T_a⁻¹·T_b; exactly T_a at 0 and T_b at 1."""
+    D = se3_inv(T_a) @ T_b
+    S = np.eye(4)
+    S[:3, :3] = so3_exp(f * so3_log(D[:3, :3]))
+    S[:3, 3] = f * D[:3, 3]
+    return T_a @ S
+
+
 def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """3x3 rotation → unit quaternion (w, x, y, z), w ≥ 0."""
     m = R

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.camera import pose_delta, se3_inv, se3_normalize
+from slam.camera import pose_delta, se3_interpolate, se3_inv, se3_normalize
 
 
 @dataclass
@@ -235,13 +235,21 @@ class Map:
             self.world_version += 1
 
     def apply_corrections(self, poses: dict[int, np.ndarray], world_m: float = 0.02,
-                          world_rad: float = 0.01) -> int:
+                          world_rad: float = 0.01, on_edge: set[int] | None = None) -> int:
         """Merge optimised keyframe poses (T_w_c, e.g. the edge's map after a loop closure)
         consistently, as ORB-SLAM's loop correction does: each listed keyframe takes its new
         pose; keyframes newer than the newest listed one (not optimised there yet) move with
         that one's correction C = T_new · T_old⁻¹; every map point moves with the correction
         of the keyframe that created it (if that keyframe moved). A correction above world_m
         / world_rad bumps `world_version`, so a local BA built on the old map is discarded.
+
+        `on_edge` (the keyframes the edge holds; a downlink lists only those that moved): the
+        others, kept only on the device, take the correction of their edge neighbours in id
+        order — interpolated on SE(3) between the previous and the next edge keyframe (an
+        unlisted edge keyframe contributes the identity), the newest edge keyframe's beyond it,
+        the oldest's before it — so a partial upload leaves no device keyframe behind in the
+        old frame while its neighbours jump (Fig. 5 at 80 Mbit/s: 2 of 3 keyframes are
+        device-only). Without `on_edge` only the listed and newer keyframes move.
         Returns how many keyframes moved."""
         with self.lock:
             corr: dict[int, np.ndarray] = {}
@@ -255,10 +263,13 @@ class Map:
                         np.asarray(T, np.float64) @ se3_inv(kf.T_w_c))
             if not corr:
                 return 0
-            newest = max(corr)
-            for k in self.keyframes:
-                if k > newest and k not in corr:
-                    corr[k] = corr[newest]
+            if on_edge is None:
+                newest = max(corr)
+                for k in self.keyframes:
+                    if k > newest and k not in corr:
+                        corr[k] = corr[newest]
+            else:
+                corr = self._propagate(corr, on_edge)
             big = False
             for k, C in corr.items():
                 kf = self.keyframes[k]
@@ -270,15 +281,41 @@ class Map:
                 big = big or d_m > world_m or d_rad > world_rad
             n = self._n
             ref = self._first_kf[:n]
-            valid = self._valid[:n]
-            for k, C in corr.items():
-                m = valid & (ref == k)
-                if m.any():
-                    self._pos[:n][m] = self._pos[:n][m] @ C[:3, :3].T + C[:3, 3]
+            ids = np.array(sorted(corr), dtype=np.int64)
+            Cs = np.stack([corr[int(k)] for k in ids])
+            j = np.clip(np.searchsorted(ids, ref), 0, len(ids) - 1)
+            m = self._valid[:n] & (ids[j] == ref)       # points created by a moved keyframe
+            if m.any():
+                P, Cm = self._pos[:n][m], Cs[j[m]]
+                self._pos[:n][m] = np.einsum("nij,nj->ni", Cm[:, :3, :3], P) + Cm[:, :3, 3]
             self.version += 1
             if big:
                 self.world_version += 1
             return len(corr)
+
+    def _propagate(self, corr: dict[int, np.ndarray], on_edge: set[int]
+                   ) -> dict[int, np.ndarray]:
+        """Corrections of every keyframe from those of the edge keyframes (see
+        apply_corrections); unlisted edge keyframes keep their pose (identity, left out)."""
+        edge = sorted({int(k) for k in on_edge if int(k) in self.keyframes} | set(corr))
+        eye = np.eye(4)
+        C_of = {k: corr.get(k, eye) for k in edge}
+        out = dict(corr)
+        ids = np.array(edge)
+        for k in self.keyframes:
+            if k in C_of:
+                continue
+            i = int(np.searchsorted(ids, k))
+            if i == 0:
+                C = C_of[edge[0]]
+            elif i == len(edge):
+                C = C_of[edge[-1]]
+            else:
+                a, b = edge[i - 1], edge[i]
+                C = se3_interpolate(C_of[a], C_of[b], (k - a) / (b - a))
+            if not np.array_equal(C, eye):
+                out[k] = C
+        return out
 
     def covisibility(self, kf_id: int) -> dict[int, int]:
         """Other keyframe id → number of map points shared with kf_id."""

@@ -54,3 +54,59 @@ def test_repeated_merges_keep_poses_rigid() -> None:
     for kf in mp.keyframes.values():
         R = kf.T_w_c[:3, :3]
         assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
+
+
+def test_device_only_keyframes_follow_their_edge_neighbours() -> None:
+    """A partial upload: the edge holds 0, 5, 10 and its downlink moves 5 and 10 (a delta
+    lists only moved keyframes). Device-only keyframes take the SE(3) interpolation of their
+    neighbours' corrections (0 keeps its pose: identity), those newer than 10 take 10's, and
+    every keyframe's points move with it; the relative pose of two device-only neighbours is
+    nearly kept. Without `on_edge` (the old rule) 1–4 and 6–9 stayed in the old frame."""
+    from slam.camera import se3_interpolate, se3_inv
+
+    mp = Map()
+    rng = np.random.default_rng(1)
+    T = [se3_exp(np.array([0.1 * k, 0.02 * k, 0, 0, 0.03 * k, 0])) for k in range(13)]
+    P = {}
+    for k in range(13):
+        kf = _kf(k, T[k])
+        mp.add_keyframe(kf)
+        P[k] = rng.normal(0, 1, (5, 3)) + np.array([0.0, 0.0, 4.0])
+        mp.create_points(kf, np.arange(5), P[k])
+    C5 = se3_exp(np.array([0.10, 0.0, 0.0, 0.0, 0.0, 0.04]))
+    C10 = se3_exp(np.array([0.20, -0.05, 0.0, 0.0, 0.02, 0.08]))
+    moved = mp.apply_corrections({5: C5 @ T[5], 10: C10 @ T[10]}, on_edge={0, 5, 10})
+    assert moved == 12                                              # all but 0 (identity)
+    np.testing.assert_allclose(mp.keyframes[0].T_w_c, T[0], atol=1e-12)
+    np.testing.assert_allclose(mp.keyframes[5].T_w_c, C5 @ T[5], atol=1e-12)
+    np.testing.assert_allclose(mp.keyframes[10].T_w_c, C10 @ T[10], atol=1e-12)
+    for k in range(1, 13):
+        if k in (5, 10):
+            continue
+        C = (se3_interpolate(np.eye(4), C5, k / 5) if k < 5 else
+             se3_interpolate(C5, C10, (k - 5) / 5) if k < 10 else C10)
+        np.testing.assert_allclose(mp.keyframes[k].T_w_c, C @ T[k], atol=1e-9)
+        np.testing.assert_allclose(mp.points(mp.keyframes[k].point_ids), transform(C, P[k]),
+                                   atol=1e-9)
+    np.testing.assert_allclose(mp.points(mp.keyframes[0].point_ids), P[0])
+    # consecutive keyframes: the change of their relative pose is spread over the gap (the
+    # old rule put all of it between 9 and 10: ≈ 0.2 m)
+    def jump(k: int) -> float:
+        rel_old = se3_inv(T[k]) @ T[k + 1]
+        rel_new = se3_inv(mp.keyframes[k].T_w_c) @ mp.keyframes[k + 1].T_w_c
+        return float(np.linalg.norm(rel_new[:3, 3] - rel_old[:3, 3]))
+
+    assert max(jump(k) for k in range(12)) < 0.05
+
+
+def test_se3_interpolate_endpoints_and_midpoint() -> None:
+    from slam.camera import se3_interpolate
+
+    A = se3_exp(np.array([0.3, -0.2, 0.1, 0.1, 0.2, -0.3]))
+    B = se3_exp(np.array([-0.1, 0.4, 0.2, -0.2, 0.1, 0.5]))
+    np.testing.assert_allclose(se3_interpolate(A, B, 0.0), A, atol=1e-12)
+    np.testing.assert_allclose(se3_interpolate(A, B, 1.0), B, atol=1e-12)
+    M = se3_interpolate(A, B, 0.5)
+    np.testing.assert_allclose(se3_interpolate(A, M, 1.0), M, atol=1e-12)
+    R = M[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
