@@ -23,7 +23,8 @@ wall seconds, and D uses that.
                       acks measure the bottleneck rate). Before the first ack, one keyframe
                       per window is sent as a probe.
 The budget is a token bucket (unused budget carries over, capped at D + the largest message)
-and nothing is sent while more than one window of bytes is still queued at the sender. The
+and nothing is sent while more than one window of bytes (plus one message) is still queued
+at the sender or sent and not yet acked (in TCP buffers, at the bottleneck). The
 upload policy picks K' ⊆ K \\ K_g,edge with d(K') ≤ tokens (`select_upload`); d = the
 encoded message size (its reference poses as of registration; the tokens are charged the bytes
 actually sent). Sent-but-unacked keyframes are excluded; without an ack by their deadline
@@ -375,7 +376,11 @@ class Uploader:
             if probe and cands:
                 budget = max(budget, min(self._sizes[c] for c in cands))
             sent = 0
-            if cands and budget > 0 and queued <= max(D, 0.0) + max_msg:
+            # bytes sent but not acked sit in the kernel's TCP buffer or the bottleneck queue,
+            # where the endpoint's queue does not see them: counting only that queue let Fig. 6's
+            # 2.8 kB/s link build minutes of backlog (ack p50 57-194 s, 2-16 keyframes acked)
+            unacked = sum(b for _, b in self.in_flight.values())
+            if cands and budget > 0 and max(queued, unacked) <= max(D, 0.0) + max_msg:
                 t0 = time.perf_counter()
                 on_edge = [k for k in self.acked if k in self.graph]
                 chosen = self.policy.select_upload(self.graph, cands, on_edge,

@@ -210,3 +210,51 @@ def test_capacity_drop_does_not_trigger_resends() -> None:
     _play(link, kfs, dt_kf=1.0, tail_s=60.0)
     _assert_complete(link, len(kfs))
     assert link.uploader.stats.resent == 0, link.uploader.stats.resent
+
+
+class _KernelBufferedEndpoint:
+    """An endpoint whose send() hands bytes to a (kernel) buffer it cannot see: its queue is
+    always empty, nothing is ever acked — a link far slower than the budget believes."""
+
+    def __init__(self, capacity_bps: float):
+        self.cap, self.sent = capacity_bps, []
+
+    def send(self, key: str, data: bytes) -> bool:
+        self.sent.append((key, len(data)))
+        return True
+
+    def subscribe(self, key: str, cb) -> None:
+        pass
+
+    def queued_bytes(self) -> int:
+        return 0
+
+    def capacity_bps(self) -> float | None:
+        return self.cap
+
+    def stats(self) -> dict[str, float]:
+        return {"sent_bytes": float(sum(n for _, n in self.sent))}
+
+    def close(self) -> None:
+        pass
+
+
+def test_unacked_bytes_bound_what_is_sent() -> None:
+    """Bytes sent and not acked count as queued: with a budget of ≈ 10 kB per window and no
+    ack ever, at most one window's bytes plus a message are outstanding (the endpoint's own
+    queue, always empty here, let the old uploader keep sending every few windows)."""
+    from device.uploader import Uploader
+
+    kfs = micro_keyframes()
+    ep = _KernelBufferedEndpoint(capacity_bps=8e4)         # × share 1 → 10 kB per window
+    up = Uploader(ep, micro_camera(), window_s=1.0, share=1.0, budget="oracle",
+                  clock=lambda: 0.0, retx_s=1e9)
+    for i, kf in enumerate(kfs):
+        up.on_keyframe(kf)
+        up.tick(float(i))
+    for t in range(len(kfs), len(kfs) + 30):
+        up.tick(float(t))
+    max_msg = max(up._sizes.values())
+    outstanding = sum(b for _, b in up.in_flight.values())
+    assert 0 < outstanding <= 10_000 + 2 * max_msg, (outstanding, max_msg)
+    assert len([k for k, _ in ep.sent if k == keys.kf_up("dev0")]) <= 2
