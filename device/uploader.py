@@ -380,7 +380,8 @@ class Uploader:
             # where the endpoint's queue does not see them: counting only that queue let Fig. 6's
             # 2.8 kB/s link build minutes of backlog (ack p50 57-194 s, 2-16 keyframes acked)
             unacked = sum(b for _, b in self.in_flight.values())
-            if cands and budget > 0 and max(queued, unacked) <= max(D, 0.0) + max_msg:
+            window_bytes = (rate or 0.0) * self.wall_window_s   # what the link carries a window
+            if cands and budget > 0 and max(queued, unacked) <= window_bytes + max_msg:
                 t0 = time.perf_counter()
                 on_edge = [k for k in self.acked if k in self.graph]
                 chosen = self.policy.select_upload(self.graph, cands, on_edge,
