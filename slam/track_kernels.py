@@ -23,23 +23,11 @@ use the numpy path). Functions are `numba.njit(cache=True, nogil=True)`.
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
 
-try:
-    if os.environ.get("ADAPTSLAM_NO_NUMBA"):
-        raise ImportError("ADAPTSLAM_NO_NUMBA set")
-    import numba
-
-    njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-    AVAILABLE = True
-except ImportError:   # pragma: no cover - exercised via the env var
-    AVAILABLE = False
-
-    def njit(f):      # type: ignore[no-redef]
-        return f
+from slam.numba_jit import AVAILABLE, njit  # noqa: F401 (AVAILABLE: callers read it here)
 
 POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], np.int32)
 _BIG = 1 << 30

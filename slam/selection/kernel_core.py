@@ -8,23 +8,10 @@ use their numpy paths). Every function is `numba.njit(cache=True, nogil=True)`.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-try:
-    if os.environ.get("ADAPTSLAM_NO_NUMBA"):
-        raise ImportError("ADAPTSLAM_NO_NUMBA set")
-    import numba
-
-    njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-    AVAILABLE = True
-except ImportError:   # pragma: no cover - exercised by the fallback test via the env var
-    AVAILABLE = False
-
-    def njit(f):      # type: ignore[no-redef]
-        return f
-
+from slam.numba_jit import AVAILABLE, njit  # noqa: F401 (AVAILABLE: callers read it here)
 
 _RESCALE_HI = 1e200   # pivot products are folded into a log before they can overflow
 _RESCALE_LO = 1e-200
