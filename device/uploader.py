@@ -375,6 +375,10 @@ class Uploader:
             probe = self.budget == "estimated" and self._rate is None and not self.in_flight
             if probe and cands:
                 budget = max(budget, min(self._sizes[c] for c in cands))
+            if getattr(self.policy, "ignores_budget", False):
+                # ORB-SLAM3's global map holds every keyframe: no allowance gates it (Fig. 4's
+                # kf_fraction gate made the baseline send 56-75 %); the link still paces it
+                budget = max(budget, float(cand_bytes))
             sent = 0
             # bytes sent but not acked sit in the kernel's TCP buffer or the bottleneck queue,
             # where the endpoint's queue does not see them: counting only that queue let Fig. 6's

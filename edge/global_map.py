@@ -63,7 +63,9 @@ class DeviceMap:
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
         self._hyp: list[tuple[LoopCandidate, bool]] = []   # recent hypotheses, (loop, used)
-        self.rejected_loops = 0
+        # loop funnel: queries made, candidates retrieved (votes), verified by PnP, accepted
+        # by the consistency check (a hypothesis can be accepted by a later query)
+        self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0}
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self.version = 0
         self.changed_in: dict[int, int] = {}
@@ -113,10 +115,15 @@ class DeviceMap:
             recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
             exclude = recent | set(covis) | {kf.kf_id}
             est = self.graph.poses()
+            st = self.loop_stats
+            st["queries"] += 1
             for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
+                st["retrieved"] += 1
                 lc = self._verify(cand, kf, votes)
                 if lc is not None:
+                    st["verified"] += 1
                     found += self._accept_consistent(lc, est)
+            st["accepted"] += len(found)
             for lc in found:
                 self.add_loop(lc.cand_id, lc.query_id, lc.T_cand_query)
         self.detector.add(kf.kf_id, kf.descriptors)

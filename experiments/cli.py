@@ -1,4 +1,5 @@
-"""`adaptslam sweep` (run the paper's sweeps, resumable) and `adaptslam paper-report`."""
+"""`adaptslam sweep` (run the paper's sweeps, resumable), `adaptslam paper-report` and
+`adaptslam loop-audit` (the edge's loops of runs against ground truth)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep` and `paper-report` commands."""
+    """Add the `sweep`, `paper-report` and `loop-audit` commands."""
     from experiments.sweeps import SWEEPS
 
     names = ", ".join(SWEEPS)
@@ -67,6 +68,22 @@ def register(subparsers: Any) -> None:
     pr.add_argument("--preamble", type=Path, default=None,
                     help="Markdown file inserted after the title (e.g. timings, caveats)")
     pr.set_defaults(func=_paper_report)
+
+    pa = subparsers.add_parser(
+        "loop-audit", help="the edge's loops of runs vs ground truth (revisits, true/false)",
+        description=(
+            "For each run folder (a device output with global_map.txt): the revisits the "
+            "uploaded keyframes offered (pairs > --gap-s apart within --radius-m and "
+            "--angle-deg by ground truth), the loops the edge accepted and how many were true, "
+            "and the edge's loop funnel (queries, retrieved, PnP-verified, accepted)."),
+    )
+    pa.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
+    pa.add_argument("--sequence", required=True, help="catalogue name of the runs' sequence")
+    pa.add_argument("--gap-s", type=float, default=10.0, help="min time apart, s (10)")
+    pa.add_argument("--radius-m", type=float, default=1.0, help="max distance, m (1.0)")
+    pa.add_argument("--angle-deg", type=float, default=30.0, help="max rotation, deg (30)")
+    pa.add_argument("--json", action="store_true", help="one JSON object per run")
+    pa.set_defaults(func=_loop_audit)
 
 
 def _db(db: Path | None) -> Path:
@@ -155,4 +172,27 @@ def _paper_report(args: argparse.Namespace) -> int:
     print(f"{res['runs']} sweep runs; report {res['report']}")
     for c in res["claims"]:
         print(f"  [{c['verdict']}] {c['claim']}")
+    return 0
+
+
+def _loop_audit(args: argparse.Namespace) -> int:
+    import json
+
+    from experiments.loop_audit import AuditParams, audit_run
+    from sequences import load_sequence
+
+    gt = load_sequence(args.sequence).groundtruth
+    p = AuditParams(gap_s=args.gap_s, radius_m=args.radius_m, angle_deg=args.angle_deg)
+    for d in args.runs:
+        r = audit_run(d, gt, p)
+        if args.json:
+            print(json.dumps({"run": str(d), **r}))
+            continue
+        rec = "-" if r["recall"] is None else f"{r['recall']:.2f}"
+        f = r["loop_stats"]
+        print(f"{d}: {r['keyframes']} keyframes, {r['revisit_queries']} revisit queries "
+              f"({r['revisit_pairs']} pairs); loops {r['loops']} ({r['true_loops']} true, "
+              f"{r['false_loops']} false); queries closed {r['queries_closed']} (recall {rec}); "
+              f"funnel queries {f.get('queries', '?')} retrieved {f.get('retrieved', '?')} "
+              f"verified {f.get('verified', '?')} accepted {f.get('accepted', '?')}")
     return 0

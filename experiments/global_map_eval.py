@@ -55,7 +55,9 @@ def write_global_map(out_dir: Path, device_map: Any, T_B_C: np.ndarray,
     atomic_write_text(path, tum_text(t_ns, T_w_b))
     info: dict[str, Any] = {"file": GLOBAL_MAP_FILE, "keyframes": len(ids),
                             "loops": len(device_map.loops), "version": int(device_map.version),
-                            "source": source}
+                            "source": source,
+                            "loop_stats": dict(getattr(device_map, "loop_stats", {})),
+                            "loop_t_s": _loop_times(device_map)}
     if groundtruth is None:
         info["ate_error"] = "no ground truth"
     elif len(ids) < 3:
@@ -66,6 +68,17 @@ def write_global_map(out_dir: Path, device_map: Any, T_B_C: np.ndarray,
         except ValueError as e:
             info["ate_error"] = str(e)
     return info
+
+
+def _loop_times(device_map: Any) -> list[list[float]]:
+    """[[t_cand_s, t_query_s]] of the map's loops (sequence seconds), for audits against
+    ground truth (experiments.loop_audit)."""
+    out = []
+    for a, b in device_map.loops:
+        ka, kb = device_map.kfs.get(a), device_map.kfs.get(b)
+        if ka is not None and kb is not None:
+            out.append([ka.t_ns * 1e-9, kb.t_ns * 1e-9])
+    return out
 
 
 def add_to_summary(out_dir: Path, info: dict[str, Any]) -> None:

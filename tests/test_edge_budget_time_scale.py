@@ -65,3 +65,24 @@ def test_kf_fraction_out_of_range_is_rejected() -> None:
     link = InProcLink(trace, None, 1.0, 0.0, 1_000_000)
     with pytest.raises(ValueError, match="kf_fraction"):
         Uploader(link.device, micro_camera(), kf_fraction=1.5)
+
+
+def test_budget_ignoring_policy_uploads_every_keyframe_under_kf_fraction() -> None:
+    """ORB-SLAM3 as the upload baseline: "the global map includes all keyframes" (paper
+    §VIII), so Fig. 4's kf_fraction allowance must not gate it (before: the window skipped
+    selection once the cumulative allowance was spent, and the baseline sent 56-75 %)."""
+    from edge_helpers import micro_keyframes
+
+    from slam.selection.base import get_policy
+
+    kfs = micro_keyframes(step=5)
+    trace = Trace(np.array([1000.0]), np.array([1e9]), loop=True)
+    link = InProcLink(trace, None, 1.0, 0.0, 10_000_000)
+    up = Uploader(link.device, micro_camera(), window_s=1.0, budget="oracle",
+                  policy=get_policy("orbslam3", None), clock=lambda: link.now,
+                  kf_fraction=0.5, retx_s=1e9)
+    for i, kf in enumerate(kfs):
+        up.on_keyframe(kf)
+        link.advance(float(i))
+        up.tick(float(i))
+    assert set(up._ever_sent) == set(up._sizes)

@@ -1,0 +1,109 @@
+"""Audit of the edge's loop closing against ground truth: which revisits the uploaded keyframes
+offered, which loops the edge accepted, and whether those were true.
+
+A *revisit pair* is two keyframes of the global map more than `gap_s` seconds apart whose
+ground-truth body poses are within `radius_m` metres and `angle_deg` degrees of relative
+rotation (the cameras are rigid on the body, so the relative rotation angle of the cameras is
+the same). A *revisit query* is a keyframe with at least one earlier revisit partner: the
+keyframes on which an ideal loop detector could close a loop. An accepted loop is *true* when
+its two keyframes satisfy the looser `true_radius_m` / `true_angle_deg` (a loop may link views
+some way apart that still overlap). Times are sequence seconds; poses world ← body (TUM).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from evaluation.ate import PoseArrays, associate, quat_to_rot
+
+
+@dataclass(frozen=True)
+class AuditParams:
+    """Thresholds (seconds, metres, degrees)."""
+
+    gap_s: float = 10.0
+    radius_m: float = 1.0
+    angle_deg: float = 30.0
+    true_radius_m: float = 2.0
+    true_angle_deg: float = 45.0
+    max_dt_s: float = 0.02
+
+
+def _gt_at(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray,
+                                                                      np.ndarray]:
+    """(index into t_s that matched, p (m,3), R (m,3,3)) of the ground truth at t_s."""
+    i_t, i_g = associate(np.asarray(t_s, np.float64), gt.t_s, max_dt_s)
+    return i_t, gt.p[i_g], quat_to_rot(gt.q_wxyz[i_g])
+
+
+def _rel_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Rotation angle of Raᵀ Rb, degrees; broadcasts over leading axes."""
+    tr = np.einsum("...ji,...ji->...", Ra, Rb)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def audit_loops(gt: PoseArrays, kf_t_s: Sequence[float], loops_t_s: Sequence[Sequence[float]],
+                params: AuditParams | None = None) -> dict[str, Any]:
+    """Revisit opportunities among the keyframes at `kf_t_s` and the truth of the loops
+    `loops_t_s` ([[t_a, t_b]]): {keyframes, revisit_pairs, revisit_queries, loops, true_loops,
+    false_loops, queries_closed, recall (queries_closed / revisit_queries, None if 0),
+    precision (true / loops, None if 0)}."""
+    p = params or AuditParams()
+    t = np.sort(np.asarray(kf_t_s, np.float64))
+    it, P, R = _gt_at(gt, t, p.max_dt_s)
+    t = t[it]
+    n = t.size
+    dist = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) if n else np.zeros((0, 0))
+    ang = _rel_angle_deg(R[:, None], R[None, :]) if n else np.zeros((0, 0))
+    dt = t[:, None] - t[None, :]                     # query (row) later than partner (column)
+    revisit = (dt > p.gap_s) & (dist < p.radius_m) & (ang < p.angle_deg)
+    queries = np.flatnonzero(revisit.any(axis=1))
+    idx = {float(v): i for i, v in enumerate(t)}
+    n_true, closed = 0, set()
+    for ta, tb in loops_t_s:
+        ia, ib = idx.get(float(ta)), idx.get(float(tb))
+        if ia is None or ib is None:        # not in the map or no ground truth there
+            ia = int(np.argmin(np.abs(t - ta))) if n else None
+            ib = int(np.argmin(np.abs(t - tb))) if n else None
+        if ia is None or ib is None:
+            continue
+        if dist[ia, ib] < p.true_radius_m and ang[ia, ib] < p.true_angle_deg:
+            n_true += 1
+        closed.add(max(ia, ib, key=lambda i: t[i]))
+    q_closed = len(closed & set(queries.tolist()))
+    n_loops = len(loops_t_s)
+    return {"keyframes": int(n), "revisit_pairs": int(revisit.sum()),
+            "revisit_queries": int(queries.size), "loops": int(n_loops),
+            "true_loops": int(n_true), "false_loops": int(n_loops - n_true),
+            "queries_closed": int(q_closed),
+            "recall": q_closed / queries.size if queries.size else None,
+            "precision": n_true / n_loops if n_loops else None}
+
+
+def audit_run(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
+              ) -> dict[str, Any]:
+    """audit_loops on a run's device output: global_map.txt (the edge's keyframes) and
+    summary.json's global_map.loop_t_s. ValueError naming the file when either is missing."""
+    import json
+    from pathlib import Path
+
+    from evaluation.ate import as_pose_arrays, read_tum
+    from experiments.global_map_eval import GLOBAL_MAP_FILE
+
+    d = Path(run_dir)
+    s_path, m_path = d / "summary.json", d / GLOBAL_MAP_FILE
+    if not m_path.is_file():
+        raise ValueError(f"{m_path}: no global map (a run with an edge writes it)")
+    gm = json.loads(s_path.read_text(encoding="utf-8")).get("global_map", {}) \
+        if s_path.is_file() else {}
+    if "loop_t_s" not in gm:
+        raise ValueError(f"{s_path}: global_map.loop_t_s missing (run made before the audit "
+                         "fields; rerun it)")
+    kf = read_tum(m_path)
+    out = audit_loops(as_pose_arrays(groundtruth), kf.t_s, gm["loop_t_s"], params)
+    out["loop_stats"] = gm.get("loop_stats", {})
+    return out

@@ -1,0 +1,41 @@
+"""Loop audit against ground truth (experiments.loop_audit): revisits found on a trajectory
+that flies a circle twice; a loop across the circle counts false."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evaluation.ate import PoseArrays, rot_to_quat
+from experiments.loop_audit import AuditParams, audit_loops
+
+
+def _two_laps(period_s: float = 20.0, dt: float = 0.05) -> PoseArrays:
+    t = np.arange(0.0, 2 * period_s, dt)
+    a = 2 * np.pi * t / period_s
+    p = np.stack([2 * np.cos(a), 2 * np.sin(a), np.ones_like(a)], axis=1)
+    R = np.zeros((t.size, 3, 3))
+    R[:, 0, 0], R[:, 0, 1] = np.cos(a + np.pi / 2), -np.sin(a + np.pi / 2)
+    R[:, 1, 0], R[:, 1, 1] = np.sin(a + np.pi / 2), np.cos(a + np.pi / 2)
+    R[:, 2, 2] = 1.0
+    return PoseArrays(t, p, rot_to_quat(R))
+
+
+def test_revisits_are_the_second_lap_and_loops_are_judged_by_ground_truth() -> None:
+    gt = _two_laps()
+    kf_t = np.round(np.arange(0.0, 40.0, 1.0), 3)
+    loops = [[2.0, 22.0],      # same place, one lap later: true
+             [5.0, 35.0]]      # half a circle apart (4 m, 180°): false
+    r = audit_loops(gt, kf_t, loops, AuditParams(gap_s=10.0, radius_m=0.5, angle_deg=20.0))
+    assert r["keyframes"] == 40
+    # every keyframe of the second lap (t = 20..39) has its twin exactly 20 s earlier
+    assert r["revisit_queries"] == 20
+    assert r["revisit_pairs"] == 20
+    assert (r["true_loops"], r["false_loops"]) == (1, 1)
+    assert r["queries_closed"] == 2         # 22 is a revisit query; so is 35 (a false loop)
+    assert r["recall"] == 2 / 20 and r["precision"] == 0.5
+
+
+def test_sparse_uploads_without_a_revisit_have_no_opportunity() -> None:
+    gt = _two_laps()
+    r = audit_loops(gt, [0.0, 1.0, 2.0, 25.0, 26.0], [], AuditParams(radius_m=0.5))
+    assert r["revisit_queries"] == 0 and r["recall"] is None and r["precision"] is None
