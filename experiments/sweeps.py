@@ -22,6 +22,11 @@ paper's 160 Mbit/s (≈ unconstrained), half of it at 80, a quarter at 40, an ei
 the regime of the paper's Fig. 5 — and the 4G pedestrian traces (30–42 Mbit/s mean) at
 ~20–27 % of it. Re-derive it if the device's keyframe rate changes (the report prints the
 uploaded fraction).
+Fig. 6 plays at 0.25× real time, where the device inserts ≈ 2.7× as many keyframes (≈ 400 vs
+≈ 150 on V102: ORB-SLAM3's keyframe rule inserts whenever local mapping is idle, and it is idle
+more often at a quarter of the frame rate; session 5), so at 0.003 the traces gave only 7–10 %
+of the demand and the edge received ≈ 10 of 400 keyframes. FIG6_SHARE = 0.003 × 2.7 ≈ 0.008
+puts the traces back at the ~20–27 % of the demand this calibration intends.
 Where the link is unlimited (fig2/3/4) the share does not
 matter (DEFAULT_SHARE 0.01 = the config default). "Unlimited" = a constant 10^6 Mbit/s link.
 """
@@ -36,7 +41,8 @@ from typing import Literal
 KEY_VERSION = 1                     # bump when RunSpec semantics change (invalidates keys)
 DEFAULT_TRIALS = 10
 DEFAULT_SHARE = 0.01                # share of the raw link capacity SLAM may use (config default)
-BANDWIDTH_SHARE = 0.003             # fig5/fig6: see the module docstring
+BANDWIDTH_SHARE = 0.003             # fig5: see the module docstring
+FIG6_SHARE = 0.008                  # fig6 at 0.25× real time: see the module docstring
 UNLIMITED_MBPS = 1e6
 PAPER_SEQUENCES: tuple[str, ...] = ("V101", "V102", "V103", "room1", "room6")
 ALL_POLICIES: tuple[str, ...] = ("random", "drop_oldest", "orbbuf", "bruteforce", "orbslam3",
@@ -262,7 +268,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig6", "Fig. 6: RMS ATE under 4G pedestrian traces (EuRoC V102, testbed)",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
           constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
-          edge="compose", time_scale=0.25, share=BANDWIDTH_SHARE,
+          edge="compose", time_scale=0.25, share=FIG6_SHARE,
           notes="device/netem/edge containers (scripts/run-trace.sh), played at 0.25× real "
           "time with the trace stretched by 4× and its capacity × 0.25 (DESIGN §5) so the "
           "Python device keeps up"),
