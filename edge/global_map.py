@@ -74,6 +74,8 @@ class DeviceMap:
         self.last_seen = 0.0
         self.last_sent_version = 0
         self.last_sent_at = -1e18
+        self.down_rtt_s: float | None = None       # downlink send → map ack, EWMA (service s)
+        self.down_resends = 0                      # of the last version sent (backoff, Karn)
         self.last_seq_time: float | None = None    # device sequence time of its last heartbeat
         self.last_seq_at = 0.0                     # service clock when it arrived
 

@@ -50,7 +50,9 @@ class EdgeParams:
     """Service timing (seconds of the service clock) and map parameters."""
 
     version_period_s: float = 1.0      # publish a new map version at most this often
-    resend_s: float = 2.0              # resend a downlink the device has not acked
+    resend_s: float = 2.0              # resend a downlink the device has not acked: at least
+    rto_rtts: float = 2.0              # … and this many measured send→ack round trips
+    max_rto_s: float = 120.0
     device_timeout_s: float = 30.0     # free a device's in-memory state after silence
     loop_iters: int = 5                # extra iSAM2 iterations after a loop
     map: MapParams = field(default_factory=MapParams)
@@ -221,7 +223,13 @@ class EdgeService:
             m.last_sent_version = 0
         else:
             if mack.map_version > m.acked_version:
+                if m.acked_version < m.last_sent_version <= mack.map_version \
+                        and m.down_resends == 0:      # Karn: a resent version's ack is ambiguous
+                    rtt = self.clock() - m.last_sent_at
+                    m.down_rtt_s = rtt if m.down_rtt_s is None else \
+                        0.75 * m.down_rtt_s + 0.25 * rtt
                 m.acked_version = mack.map_version
+                m.down_resends = 0
             elif mack.map_version < m.acked_version:   # device restarted or lost a map
                 m.acked_version = mack.map_version
                 m.last_sent_version = 0
@@ -262,16 +270,28 @@ class EdgeService:
     def _downlink(self, m: DeviceMap, now: float) -> None:
         if m.version <= m.acked_version:
             return
-        if m.last_sent_version == m.version and now - m.last_sent_at < self.p.resend_s:
+        # one downlink in flight: a newer version waits for the ack of the last one sent, or
+        # its timeout. Each downlink carries every change since the acked version, so sending
+        # a version a second on a slow downlink (Fig. 6: acks of maps queue behind keyframes on
+        # the uplink) filled it with ever-growing copies, and keyframe acks queued behind them
+        if m.last_sent_version > m.acked_version and now - m.last_sent_at < self._rto(m):
             return
         ids, poses = m.changes_since(m.acked_version)
         msg = MapDownlink(m.device_id, m.version, m.acked_version, ids, poses,
                           n_loops=len(m.loops), full=m.acked_version == 0)
         data = encode(msg)
         if self.ep.send(keys.map_down(m.device_id), data):
+            m.down_resends = m.down_resends + 1 if m.last_sent_version > m.acked_version else 0
             m.last_sent_version, m.last_sent_at = m.version, now
             self.counters["downlinks"] += 1
             self._tel(m, "bytes", {"direction": "down", "bytes": len(data), "window_s": 0.0})
+
+    def _rto(self, m: DeviceMap) -> float:
+        """Downlink timeout, service seconds: max(resend_s, rto_rtts × RTT), doubled per
+        resend of the unacked version (backoff), ≤ max_rto_s."""
+        rtt = m.down_rtt_s or 0.0
+        base = max(self.p.resend_s, self.p.rto_rtts * rtt)
+        return min(self.p.max_rto_s, base * 2.0 ** min(m.down_resends, 16))
 
     # ---------------------------------------------------------------- introspection
     def _publish_snapshot(self) -> None:

@@ -258,3 +258,26 @@ def test_unacked_bytes_bound_what_is_sent() -> None:
     outstanding = sum(b for _, b in up.in_flight.values())
     assert 0 < outstanding <= 10_000 + 2 * max_msg, (outstanding, max_msg)
     assert len([k for k, _ in ep.sent if k == keys.kf_up("dev0")]) <= 2
+
+
+def test_slow_downlink_carries_one_map_at_a_time() -> None:
+    """A new map version a second, each downlink carrying every change since the acked
+    version: on a downlink slower than that, the edge sent a copy per version (and resent
+    every 2 s) while the device's map acks were still on their way, and keyframe acks queued
+    behind them. One downlink in flight (timeout from the measured round trip): fewer
+    downlinks, and the device still ends on the edge's last version with every pose."""
+    kfs = micro_keyframes()
+    link = InProcEdgeLink(micro_camera(), up=_const(0.5), down=_const(0.5), share=0.05,
+                          delay_s=0.5)                   # 3 kB/s each way, as Fig. 6's links
+    t = 0.0
+    for k in kfs:
+        link.on_keyframe(k)
+        for _ in range(5):
+            t += 0.2
+            link.tick(t)
+    link.drain(t + 300.0)
+    _assert_complete(link, len(kfs))
+    snap = link.edge.snapshot()
+    # measured: 115 downlinks for 19 versions before, 55 now
+    assert snap["downlinks"] <= 3 * snap["versions"], (snap["downlinks"], snap["versions"])
+    assert link.edge.maps["dev0"].down_rtt_s is not None
