@@ -84,6 +84,9 @@ class UploadConfig:
     # Fig. 4: upload only this fraction of all keyframe bytes created so far (cumulative, so a
     # keyframe passed over stays a candidate); the link's capacity is then not the limit
     kf_fraction: float | None = None
+    # ablation, not the paper: only keyframes made in the last this-many sequence seconds are
+    # upload candidates (unset: every keyframe not yet on the edge, Problem 2 as written)
+    candidate_horizon_s: float | None = None
 
 
 @dataclass
@@ -172,6 +175,8 @@ def _check_ranges(cfg: Config) -> None:
         (up.window_s > 0, "upload.window_s must be > 0"),
         (up.kf_fraction is None or 0 < up.kf_fraction <= 1,
          "upload.kf_fraction must be in (0, 1] (or unset)"),
+        (up.candidate_horizon_s is None or up.candidate_horizon_s > 0,
+         "upload.candidate_horizon_s must be > 0 (or unset)"),
         (up.budget in BUDGET_SOURCES, f"upload.budget must be one of {BUDGET_SOURCES}"),
         (up.policy in LOCAL_POLICIES, f"upload.policy must be one of {LOCAL_POLICIES}"),
         (run.mode in MODES, f"run.mode must be one of {MODES}"),

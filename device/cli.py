@@ -102,7 +102,8 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
                   policy_name=cfg.upload.policy, selection_cfg=cfg.selection,
                   inertial=cfg.run.mode == "stereo-inertial", telemetry=telemetry,
                   time_scale=cfg.link.time_scale,
-                  kf_fraction=cfg.upload.kf_fraction)
+                  kf_fraction=cfg.upload.kf_fraction,
+                  candidate_horizon_s=cfg.upload.candidate_horizon_s)
     return up, close
 
 

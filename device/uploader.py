@@ -187,7 +187,7 @@ class Uploader:
                  clock: Callable[[], float] | None = None, retx_s: float | None = None,
                  ewma_alpha: float = 0.25, time_scale: float = 1.0,
                  kf_fraction: float | None = None, n_refs: int = 8,
-                 pose_lock: Any = None):
+                 pose_lock: Any = None, candidate_horizon_s: float | None = None):
         from slam.uncertainty import PoseGraph
 
         if budget not in ("oracle", "estimated"):
@@ -198,7 +198,13 @@ class Uploader:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         if kf_fraction is not None and not 0 < kf_fraction <= 1:
             raise ValueError(f"kf_fraction must be in (0, 1], got {kf_fraction}")
+        if candidate_horizon_s is not None and not candidate_horizon_s > 0:
+            raise ValueError(f"candidate_horizon_s must be > 0, got {candidate_horizon_s}")
         self.kf_fraction = kf_fraction
+        # ablation (not the paper): keyframes registered more than this many sequence seconds
+        # ago stop being candidates (None: every keyframe not on the edge, Problem 2 as written)
+        self.horizon_s = candidate_horizon_s
+        self._registered_at: dict[int, float] = {}
         self._created_bytes = 0        # Σ sizes of every keyframe registered (kf_fraction)
         self._first_sent_bytes = 0     # Σ sizes of keyframes sent at least once
         if policy is None:
@@ -292,6 +298,7 @@ class Uploader:
                 if other in self.graph and other != kid:
                     self.graph.set_covisibility(kid, int(other), int(w))
             self._kfs[kid], self._covis[kid] = kf, {int(a): int(w) for a, w in cv.items()}
+            self._registered_at[kid] = self._now
             delta = imu_delta_of(kf)
             if delta is not None:
                 self._imu[kid] = delta
@@ -327,9 +334,11 @@ class Uploader:
                     self.graph.remove_keyframe(kf_id)
 
     def candidates(self) -> list[int]:
-        """K \\ K_g,edge minus keyframes in flight."""
+        """K \\ K_g,edge minus keyframes in flight (and, with a horizon, older ones)."""
         with self._lock:
-            return [k for k in self._kfs if k not in self.acked and k not in self.in_flight]
+            oldest = -np.inf if self.horizon_s is None else self._now - self.horizon_s
+            return [k for k in self._kfs if k not in self.acked and k not in self.in_flight
+                    and self._registered_at.get(k, self._now) >= oldest]
 
     # ---------------------------------------------------------------- windows
     def tick(self, seq_time_s: float) -> None:

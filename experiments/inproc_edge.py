@@ -55,7 +55,8 @@ class InProcEdgeLink:
                  store_path: str | Path | None = None, edge_params: EdgeParams | None = None,
                  telemetry: TelemetrySink | None = None,
                  edge_telemetry: TelemetrySink | None = None, t0_s: float = 0.0,
-                 kf_fraction: float | None = None, threaded: bool = False):
+                 kf_fraction: float | None = None, threaded: bool = False,
+                 candidate_horizon_s: float | None = None):
         self._lock = threading.Lock()          # link + edge + uploader windows, one at a time
         self._cv = threading.Condition()
         self._threaded, self._worker = threaded, None
@@ -72,7 +73,7 @@ class InProcEdgeLink:
             self.link.device, camera, device_id=device_id, window_s=window_s, share=share,
             budget=budget, policy_name=policy_name, selection_cfg=selection_cfg,
             inertial=inertial, telemetry=telemetry, clock=lambda: self.link.now,
-            kf_fraction=kf_fraction)
+            kf_fraction=kf_fraction, candidate_horizon_s=candidate_horizon_s)
 
     @classmethod
     def from_config(cls, cfg: Any, camera: CameraInfo, telemetry: TelemetrySink | None = None,
@@ -84,7 +85,8 @@ class InProcEdgeLink:
                    budget=cfg.upload.budget, policy_name=cfg.upload.policy,
                    selection_cfg=cfg.selection, inertial=cfg.run.mode == "stereo-inertial",
                    device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry,
-                   kf_fraction=cfg.upload.kf_fraction, threaded=bool(cfg.run.realtime))
+                   kf_fraction=cfg.upload.kf_fraction, threaded=bool(cfg.run.realtime),
+                   candidate_horizon_s=cfg.upload.candidate_horizon_s)
 
     def attach_pose_lock(self, lock: Any) -> None:
         """See device.uploader.Uploader.attach_pose_lock."""

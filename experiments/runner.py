@@ -106,7 +106,7 @@ def spec_overrides(spec: RunSpec) -> list[str]:
     ov += [f"link.up_trace={trace}", f"link.down_trace={trace}"]
     if c.kind == "fraction":
         ov.append(f"upload.kf_fraction={c.value}")
-    return ov
+    return ov + list(spec.overrides)
 
 
 def spec_config(spec: RunSpec) -> dict[str, Any]:

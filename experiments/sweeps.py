@@ -122,6 +122,8 @@ class RunSpec:
     # frame a device has; unpaced runs with the front-end cache play 2–3× faster than real
     # time and starve local mapping (BAs skipped/aborted → divergence on V102)
     realtime: bool = False
+    # extra `section.field=value` config overrides (ablations beyond the paper's figures)
+    overrides: tuple[str, ...] = ()
     sweep: str = field(default="", compare=False)
 
     def spec_dict(self, with_seed: bool = True) -> dict[str, object]:
@@ -133,6 +135,10 @@ class RunSpec:
             d.pop("time_scale")
         if not d["realtime"]:
             d.pop("realtime")
+        if not d["overrides"]:
+            d.pop("overrides")
+        else:
+            d["overrides"] = list(d["overrides"])
         if not with_seed:
             d.pop("seed")
         d["key_version"] = KEY_VERSION
@@ -189,6 +195,7 @@ class Sweep:
     trials: int = DEFAULT_TRIALS
     time_scale: float = 1.0
     realtime: bool = True           # in-process runs paced at the camera rate (RunSpec)
+    overrides: tuple[str, ...] = ()  # extra config overrides of every run (ablations)
     notes: str = ""
 
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
@@ -246,7 +253,8 @@ class Sweep:
                        l_f=min(ms.l_f, l_loc - 1) if bounded else None, constraint=con,
                        share=self.share, edge=edge, seed=0, max_frames=max_frames,
                        time_scale=self.time_scale, sweep=self.name,
-                       realtime=self.realtime and edge != "compose")
+                       realtime=self.realtime and edge != "compose",
+                       overrides=self.overrides)
 
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
@@ -272,6 +280,15 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           notes="device/netem/edge containers (scripts/run-trace.sh), played at 0.25× real "
           "time with the trace stretched by 4× and its capacity × 0.25 (DESIGN §5) so the "
           "Python device keeps up"),
+    Sweep("fig5-horizon", "Ablation (not in the paper): Fig. 5's claim cells with upload "
+          "candidates limited to keyframes of the last 10 s",
+          "upload", ("V102",), (STEREO,), ("orbbuf", "adaptslam"),
+          constraints=(Constraint("bandwidth", 80), Constraint("bandwidth", 40)),
+          share=BANDWIDTH_SHARE, overrides=("upload.candidate_horizon_s=10",),
+          notes="Problem 2 as written keeps every keyframe not on the edge a candidate; on a "
+          "budget below the keyframe rate AdaptSLAM's connected greedy back-fills the oldest "
+          "gap and the edge map lags the device (80 Mbit/s: keyframes of 0-44 s of 83.5 s "
+          "uploaded). This asks whether a freshness horizon changes the comparison"),
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),

@@ -86,3 +86,30 @@ def test_budget_ignoring_policy_uploads_every_keyframe_under_kf_fraction() -> No
         link.advance(float(i))
         up.tick(float(i))
     assert set(up._ever_sent) == set(up._sizes)
+
+
+@pytest.mark.parametrize("horizon", [None, 3.0])
+def test_candidate_horizon_drops_keyframes_registered_too_long_ago(horizon) -> None:
+    """upload.candidate_horizon_s (an ablation): on a link that carries nothing, keyframes
+    registered more than the horizon ago stop being candidates; unset, all stay (Problem 2
+    as written: K minus K_g,edge)."""
+    from edge_helpers import micro_keyframes
+
+    kfs = micro_keyframes(step=5)[:10]
+    trace = Trace(np.array([1000.0]), np.array([8.0]), loop=True)     # 1 B/s: nothing fits
+    link = InProcLink(trace, None, 1.0, 0.0, 10_000_000)
+    up = Uploader(link.device, micro_camera(), window_s=1.0, budget="oracle",
+                  clock=lambda: link.now, candidate_horizon_s=horizon)
+    for i, kf in enumerate(kfs):
+        up.tick(float(i))
+        up.on_keyframe(kf)
+    up.tick(float(len(kfs) - 1))
+    ids = [int(k.id) for k in kfs]
+    assert up.candidates() == (ids if horizon is None else ids[-4:])    # registered at 6..9 s
+
+
+def test_bad_candidate_horizon_is_rejected() -> None:
+    trace = Trace(np.array([10.0]), np.array([1e6]), loop=True)
+    link = InProcLink(trace, None, 1.0, 0.0, 1_000_000)
+    with pytest.raises(ValueError, match="candidate_horizon_s"):
+        Uploader(link.device, micro_camera(), candidate_horizon_s=0.0)

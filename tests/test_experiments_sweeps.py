@@ -201,3 +201,14 @@ def test_constraint_filter() -> None:
         trials=1, constraints=("foot3",))} == {"foot3"}
     with pytest.raises(ValueError, match="constraints"):
         get_sweep("fig5").expand(constraints=("33",))
+
+
+def test_ablation_overrides_reach_the_config_and_the_key() -> None:
+    """A sweep's extra overrides end in every run's config and change its key; sweeps
+    without them keep their keys (spec_dict leaves the empty field out)."""
+    from dataclasses import replace
+
+    spec = get_sweep("fig5-horizon").expand(trials=1)[0]
+    assert runner.spec_config(spec)["upload"]["candidate_horizon_s"] == 10.0
+    plain = replace(spec, overrides=())
+    assert plain.key != spec.key and "overrides" not in plain.spec_dict()
