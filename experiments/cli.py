@@ -195,4 +195,10 @@ def _loop_audit(args: argparse.Namespace) -> int:
               f"{r['false_loops']} false); queries closed {r['queries_closed']} (recall {rec}); "
               f"funnel queries {f.get('queries', '?')} retrieved {f.get('retrieved', '?')} "
               f"verified {f.get('verified', '?')} accepted {f.get('accepted', '?')}")
+        c = r.get("coverage")
+        if c:
+            print(f"  edge keyframes span {c['first_kf_s']:.1f}-{c['last_kf_s']:.1f} s of "
+                  f"{c['trajectory_s']:.1f} s; gap p50 {c['gap_p50_s']:.2f} s, max "
+                  f"{c['gap_max_s']:.1f} s; {100 * c['far_frames']:.0f} % of frames > 5 s "
+                  "from an edge keyframe")
     return 0

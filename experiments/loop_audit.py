@@ -106,4 +106,23 @@ def audit_run(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
     kf = read_tum(m_path)
     out = audit_loops(as_pose_arrays(groundtruth), kf.t_s, gm["loop_t_s"], params)
     out["loop_stats"] = gm.get("loop_stats", {})
+    traj = d / "trajectory.txt"
+    if traj.is_file() and len(kf):
+        out["coverage"] = upload_coverage(read_tum(traj).t_s, kf.t_s)
     return out
+
+
+def upload_coverage(frame_t_s: Sequence[float], kf_t_s: Sequence[float],
+                    far_s: float = 5.0) -> dict[str, float]:
+    """How the edge's keyframes cover the device trajectory (seconds from its first frame):
+    {trajectory_s, first_kf_s, last_kf_s, gap_p50_s, gap_max_s, far_frames (fraction of
+    frames more than far_s from every edge keyframe)}."""
+    ft = np.asarray(frame_t_s, np.float64)
+    kt = np.sort(np.asarray(kf_t_s, np.float64))
+    t0 = ft.min()
+    gaps = np.diff(kt) if kt.size > 1 else np.zeros(1)
+    pos = np.clip(np.searchsorted(kt, ft), 1, max(kt.size - 1, 1))
+    near = np.minimum(np.abs(ft - kt[pos - 1]), np.abs(ft - kt[np.minimum(pos, kt.size - 1)]))
+    return {"trajectory_s": float(ft.max() - t0), "first_kf_s": float(kt[0] - t0),
+            "last_kf_s": float(kt[-1] - t0), "gap_p50_s": float(np.median(gaps)),
+            "gap_max_s": float(gaps.max()), "far_frames": float(np.mean(near > far_s))}

@@ -39,3 +39,14 @@ def test_sparse_uploads_without_a_revisit_have_no_opportunity() -> None:
     gt = _two_laps()
     r = audit_loops(gt, [0.0, 1.0, 2.0, 25.0, 26.0], [], AuditParams(radius_m=0.5))
     assert r["revisit_queries"] == 0 and r["recall"] is None and r["precision"] is None
+
+
+def test_coverage_of_uploads_that_stop_half_way() -> None:
+    """Edge keyframes every 0.5 s over the first half of a 100 s trajectory: the second half's
+    frames (beyond 5 s of the last one) are far; gaps are 0.5 s."""
+    from experiments.loop_audit import upload_coverage
+
+    frames = np.arange(0.0, 100.0, 0.05)
+    c = upload_coverage(frames, np.arange(0.0, 50.0, 0.5))
+    assert c["last_kf_s"] == 49.5 and c["gap_max_s"] == 0.5
+    assert abs(c["far_frames"] - (100.0 - 54.5) / 100.0) < 0.01
