@@ -72,7 +72,7 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
     stereo-inertial uploads carry (device.uploader.imu_calib)."""
     if cfg.run.edge == "none":
         return None, []
-    from device.uploader import CameraInfo
+    from device.upload_message import CameraInfo
 
     info = CameraInfo.from_camera(cam, imu if cfg.run.mode == "stereo-inertial" else None)
     if cfg.run.edge == "inproc":
@@ -149,7 +149,7 @@ def _main(args: argparse.Namespace) -> int:
         telemetry = ZenohTelemetrySink(mg, "device", z.device_id)
     imu = None
     if cfg.run.mode == "stereo-inertial" and cfg.run.edge != "none":
-        from device.uploader import imu_calib
+        from device.upload_message import imu_calib
         from slam.imu import GRAVITY
 
         imu = imu_calib(rect.T_B_C0rect, seq.calib.imu, GRAVITY)

@@ -24,7 +24,7 @@ def micro_keyframes(step: int = 5, n_features: int = 1000) -> tuple[list[Any], A
     """Real keyframe objects from euroc-micro (ORB + stereo depth, ground-truth poses)."""
     import cv2
 
-    from device.uploader import CameraInfo
+    from device.upload_message import CameraInfo
     from sequences import load_sequence
     from slam.camera import StereoCamera
     from slam.features import OrbExtractor
@@ -83,7 +83,7 @@ def _dist(v: list[int]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything (see module doc); returns a JSON-able dict."""
-    from device.uploader import keyframe_message
+    from device.upload_message import keyframe_message
     from experiments.inproc_edge import InProcEdgeLink
     from traces import load_trace
     from wire.schemas import ImuDelta, decode, encode

@@ -42,7 +42,7 @@ def load_v101() -> SimpleNamespace:
 
 def calibration() -> tuple[Any, Any, Any]:
     """(CameraInfo with ImuCalib, CameraInfo without, ImuNoiseParams) of euroc-micro."""
-    from device.uploader import CameraInfo, imu_calib
+    from device.upload_message import CameraInfo, imu_calib
     from sequences import load_sequence
     from slam.imu import ImuNoiseParams
 
@@ -98,7 +98,7 @@ def keyframes(d: SimpleNamespace, T_B_C: np.ndarray, noise: Any, start: int, n: 
 
 def feed(kfs: list[SimpleNamespace], cam: Any) -> tuple[Any, list[float], list[float]]:
     """DeviceMap fed the encoded uploads; (map, wall ms, cpu ms per insert + update)."""
-    from device.uploader import keyframe_message
+    from device.upload_message import keyframe_message
     from edge.global_map import DeviceMap, MapParams
     from wire.schemas import decode, encode
 
@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything (see module doc); returns a JSON-able dict."""
     import gtsam
 
-    from device.uploader import keyframe_message
+    from device.upload_message import keyframe_message
     from edge.vi_graph import preintegration_of
     from slam.imu import make_params, preintegrate
     from wire.schemas import decode, encode

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from device.uploader import CameraInfo, Uploader
+from device.upload_message import CameraInfo
+from device.uploader import Uploader
 from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore
 from wire.inproc import InProcLink

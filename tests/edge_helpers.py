@@ -68,7 +68,7 @@ def micro_keyframes(step: int = 5, n_features: int = 1000) -> tuple[SimpleNamesp
 
 def micro_camera():
     """CameraInfo of euroc-micro's rectified left camera."""
-    from device.uploader import CameraInfo
+    from device.upload_message import CameraInfo
     from sequences import load_sequence
 
     seq = load_sequence("euroc-micro")
@@ -78,7 +78,7 @@ def micro_camera():
 
 def upload_messages(device_id: str = "dev0", step: int = 5) -> list[KeyframeUpload]:
     """KeyframeUpload messages for the micro keyframes."""
-    from device.uploader import keyframe_message
+    from device.upload_message import keyframe_message
 
     cam = micro_camera()
     return [keyframe_message(k, k.extra["covis"], cam, device_id) for k in micro_keyframes(step)]

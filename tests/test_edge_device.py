@@ -11,7 +11,7 @@ import pytest
 
 from adaptslam.config import load_config
 from device.run import camera_of, run_device
-from device.uploader import CameraInfo
+from device.upload_message import CameraInfo
 from experiments.inproc_edge import InProcEdgeLink
 from sequences import load_sequence
 

@@ -166,7 +166,7 @@ def test_10000_malformed_messages(edge) -> None:
     rng = np.random.default_rng(1)
     good_kf = micro_keyframes()[0]
     dev = Device(port)
-    from device.uploader import keyframe_message
+    from device.upload_message import keyframe_message
 
     msg = keyframe_message(good_kf, {}, micro_camera(), "dev0")
     good = encode(msg)

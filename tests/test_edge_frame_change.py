@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from device.uploader import CameraInfo, imu_calib
+from device.upload_message import CameraInfo, imu_calib
 from edge.service import EdgeParams, load_device_map
 from edge.vi_graph import VIPoseGraph
 from experiments.inproc_edge import InProcEdgeLink

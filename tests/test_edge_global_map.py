@@ -18,7 +18,7 @@ from adaptslam.config import load_config
 from device.cli import _global_map
 from device.run import camera_of, run_device
 from device.synthetic import SyntheticSequence
-from device.uploader import CameraInfo
+from device.upload_message import CameraInfo
 from evaluation.ate import as_pose_arrays
 from evaluation.report import write_run_report
 from experiments.global_map_eval import ensure_global_map

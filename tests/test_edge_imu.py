@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from adaptslam.paths import shared_root
-from device.uploader import CameraInfo, imu_calib, keyframe_message
+from device.upload_message import CameraInfo, imu_calib, keyframe_message
 from edge.global_map import DeviceMap, MapParams
 from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from device.uploader import imu_delta_of
+from device.upload_message import imu_delta_of
 from wire.imu import chain, compose, split
 
 
