@@ -61,7 +61,10 @@ def _canon(x: Any) -> str:
 
 
 def _sig(spec: dict[str, Any]) -> tuple[Any, ...]:
-    return tuple(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence")
+    # an ablation's overrides (absent from the specs of runs without any) tell its runs
+    # apart from the figure's own: fig5-horizon's cells are fig5's plus one override
+    extra = _canon(list(spec.get("overrides") or []))
+    return (*(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence"), extra)
 
 
 def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]

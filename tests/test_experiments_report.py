@@ -135,3 +135,22 @@ def test_fig4_is_judged_on_the_global_map_ate(tmp_path: Path, global_map: bool) 
         assert "**fallback to the RMS ATE of the device trajectory" in md
         assert "| mean device ATE (fallback) [m] |" in md
         assert "(judged on ate_rmse: fallback)" in md and "[device ATE: fallback]" in md
+
+
+def test_ablation_runs_are_not_pooled_into_the_figure(tmp_path: Path) -> None:
+    """fig5-horizon's cells are fig5's plus one config override: each sweep's section holds
+    only its own runs (before, the ablation's runs were listed under fig5 and vice versa)."""
+    from experiments.paper_report import load_rows, sweep_rows
+
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        for name, v in (("fig5", 0.2), ("fig5-horizon", 0.05)):
+            s = get_sweep(name).expand(trials=1, policies=("adaptslam",),
+                                       constraints=("80",))[0]
+            rid = st.add_run({**store_meta(s, name), "status": "complete", "code_rev": "a1"})
+            st.add_metrics(rid, {"ate_rmse": (v, "m")})
+    with ResultsStore(db) as st:
+        rows = load_rows(st)
+    for name, v in (("fig5", 0.2), ("fig5-horizon", 0.05)):
+        got = [r for rs in sweep_rows(get_sweep(name), rows).values() for r in rs]
+        assert [r["metrics"]["ate_rmse"] for r in got] == [v], name
