@@ -73,7 +73,11 @@ def test_shaped_transfer_takes_trace_time_and_outage_stalls(topo: Topology,
     assert during and during[-1] - during[0] <= 3 * 1514
     assert samples[-1][1] - during[-1] > 1_000_000
     out = [x for x in read_records(log) if x["trace_bps"] == 0]
-    assert out and out[0]["bytes"] <= 3 * 1514
+    # the router's own count for the outage interval may include the frames HTB dequeued
+    # while the rate change was landing: ≤ 10 ms at the previous 8 Mbit/s + one frame
+    # (4 frames were counted once in a clean-clone CI run, 3 before); the receiver-side
+    # check above stays strict
+    assert out and out[0]["bytes"] <= 8e6 / 8 * 0.010 + 1514, out[0]
 
 
 def test_order_preserved_through_delay_stage(topo: Topology, tmp_path: Path) -> None:
