@@ -62,15 +62,10 @@ def audit_loops(gt: PoseArrays, kf_t_s: Sequence[float], loops_t_s: Sequence[Seq
     dt = t[:, None] - t[None, :]                     # query (row) later than partner (column)
     revisit = (dt > p.gap_s) & (dist < p.radius_m) & (ang < p.angle_deg)
     queries = np.flatnonzero(revisit.any(axis=1))
-    idx = {float(v): i for i, v in enumerate(t)}
     n_true, closed = 0, set()
-    for ta, tb in loops_t_s:
-        ia, ib = idx.get(float(ta)), idx.get(float(tb))
-        if ia is None or ib is None:        # not in the map or no ground truth there
-            ia = int(np.argmin(np.abs(t - ta))) if n else None
-            ib = int(np.argmin(np.abs(t - tb))) if n else None
-        if ia is None or ib is None:
-            continue
+    for ta, tb in loops_t_s if n else ():
+        # the keyframes nearest the loop's times (the map file's stamps are rounded text)
+        ia, ib = int(np.argmin(np.abs(t - ta))), int(np.argmin(np.abs(t - tb)))
         if dist[ia, ib] < p.true_radius_m and ang[ia, ib] < p.true_angle_deg:
             n_true += 1
         closed.add(max(ia, ib, key=lambda i: t[i]))
