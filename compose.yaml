@@ -148,6 +148,10 @@ services:
       - zenoh.mgmt_connect=[tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.30:7448,tcp/${ADAPTSLAM_NET_PREFIX:-172.29}.3.2:7448]
       - --set
       - link.share=${ADAPTSLAM_LINK_SCALE:-0.01}
+      # POLICY is both the local-map and the upload policy (fig6 compares both); --policy
+      # alone sets only run.policy, so every compose run uploaded with adaptslam before
+      - --set
+      - upload.policy=${ADAPTSLAM_POLICY:-adaptslam}
       - --set
       - link.up_trace=${ADAPTSLAM_TRACE:-foot1}
       - --set
