@@ -73,8 +73,8 @@ if [ -n "$why" ]; then
       "(adaptslam run --edge inproc, same trace applied to message delivery)"
   mkdir -p "$run_dir"
   "$BIN/adaptslam" run --sequence "$SEQUENCE" --policy "$POLICY" --mode "$MODE" --edge inproc \
-    --out "$run_dir/device" --set "link.share=$LINK_SCALE" --set "link.up_trace=$TRACE" \
-    --set "link.down_trace=$TRACE" --set "link.time_scale=$TIME_SCALE" ||
+    --out "$run_dir/device" --set "upload.policy=$POLICY" --set "link.share=$LINK_SCALE" \
+    --set "link.up_trace=$TRACE" --set "link.down_trace=$TRACE" --set "link.time_scale=$TIME_SCALE" ||
     { echo "in-process run failed" >"$run_dir/INCOMPLETE"; die "the in-process run failed"; }
   "$BIN/adaptslam" report --run-dir "$run_dir/device" --out "$run_dir" --run-id "$RUN_ID" ||
     { echo "report failed" >"$run_dir/INCOMPLETE"; die "the report failed"; }

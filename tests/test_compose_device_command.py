@@ -32,3 +32,29 @@ def test_compose_device_uploads_with_the_run_policy() -> None:
     ov.append(f"run.policy={argv[i + 1]}")
     cfg = config_from_dict({}, ov)
     assert cfg.run.policy == "random" and cfg.upload.policy == "random"
+
+
+def test_in_process_path_uploads_with_the_run_policy(tmp_path: Path) -> None:
+    """run-trace.sh's NO_DOCKER path: the `adaptslam run` it issues sets upload.policy too
+    (the binaries are recorders here; the real run is the smoke test's job)."""
+    import os
+    import subprocess
+
+    log = tmp_path / "argv.log"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name in ("adaptslam", "python"):
+        exe = bin_dir / name
+        exe.write_text(f'#!/bin/sh\necho "{name} $*" >> "{log}"\n')
+        exe.chmod(0o755)
+    env = dict(os.environ, NO_DOCKER="1", ADAPTSLAM_BIN=str(bin_dir),
+               ADAPTSLAM_RESULTS=str(tmp_path / "results"), RUN_ID="t")
+    p = subprocess.run(["scripts/run-trace.sh", "foot1", "V102", "orbbuf", "stereo"], cwd=ROOT,
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    run = next(ln.split()[1:] for ln in log.read_text().splitlines()
+               if ln.startswith("adaptslam run "))
+    ov = [run[i + 1] for i, a in enumerate(run) if a == "--set"]
+    ov.append(f"run.policy={run[run.index('--policy') + 1]}")
+    cfg = config_from_dict({}, ov)
+    assert cfg.run.policy == "orbbuf" and cfg.upload.policy == "orbbuf"
