@@ -294,6 +294,11 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     ran = [s for s in lm_stats if not s.error and not s.skipped]
     summary: dict[str, Any] = {
         "sequence": seq.name, "mode": run.mode, "policy": run.policy, "edge": run.edge,
+        # what uploaded (the local-map policy above need not be it: compose runs once
+        # uploaded with the default whatever --policy said) and over which link
+        "upload_policy": cfg.upload.policy if edge_link is not None else None,
+        "link": {"up_trace": cfg.link.up_trace, "share": cfg.link.share,
+                 "time_scale": cfg.link.time_scale} if edge_link is not None else None,
         "frames": int(player.n), "processed": processed, "tracked": tracked,
         "lost": processed - tracked,
         "dropped": int(player.n - processed - player.bad_frames),

@@ -82,7 +82,12 @@ def register(subparsers: Any) -> None:
     pa.add_argument("--gap-s", type=float, default=10.0, help="min time apart, s (10)")
     pa.add_argument("--radius-m", type=float, default=1.0, help="max distance, m (1.0)")
     pa.add_argument("--angle-deg", type=float, default=30.0, help="max rotation, deg (30)")
-    pa.add_argument("--json", action="store_true", help="one JSON object per run")
+    out = pa.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help="one JSON object per run")
+    out.add_argument("--markdown", action="store_true",
+                     help="one Markdown table, a row per run: policy (upload policy), trace, "
+                     "device and edge-map ATE, dropped frames, keyframes made and acked, "
+                     "resends, edge keyframe span, frames > 5 s from the edge map, loops")
     pa.set_defaults(func=_loop_audit)
 
 
@@ -178,11 +183,14 @@ def _paper_report(args: argparse.Namespace) -> int:
 def _loop_audit(args: argparse.Namespace) -> int:
     import json
 
-    from experiments.loop_audit import AuditParams, audit_run
+    from experiments.loop_audit import AuditParams, audit_run, markdown_table, run_row
     from sequences import load_sequence
 
     gt = load_sequence(args.sequence).groundtruth
     p = AuditParams(gap_s=args.gap_s, radius_m=args.radius_m, angle_deg=args.angle_deg)
+    if args.markdown:
+        print(markdown_table([run_row(d, gt, p) for d in args.runs]))
+        return 0
     for d in args.runs:
         r = audit_run(d, gt, p)
         if args.json:

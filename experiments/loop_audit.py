@@ -121,3 +121,54 @@ def upload_coverage(frame_t_s: Sequence[float], kf_t_s: Sequence[float],
     return {"trajectory_s": float(ft.max() - t0), "first_kf_s": float(kt[0] - t0),
             "last_kf_s": float(kt[-1] - t0), "gap_p50_s": float(np.median(gaps)),
             "gap_max_s": float(gaps.max()), "far_frames": float(np.mean(near > far_s))}
+
+
+def run_row(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
+            ) -> dict[str, Any]:
+    """audit_run plus the run's own figures from summary.json, for one table row: policy and
+    upload_policy, trace, device and edge-map RMS ATE (m), frames and frames dropped, keyframes
+    made, keyframes acked by the edge, resends. A missing figure is None."""
+    import json
+    from pathlib import Path
+
+    d = Path(run_dir)
+    out = audit_run(d, groundtruth, params)
+    s = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+    link = s.get("edge_link") or {}
+    link = link.get("uploader", link)           # in-process runs nest the uploader's counters
+    gm = s.get("global_map") or {}
+    out.update(
+        run=d.parent.name if d.name == "device" else d.name, policy=s.get("policy"),
+        upload_policy=s.get("upload_policy"), trace=(s.get("link") or {}).get("up_trace"),
+        device_ate_m=(s.get("ate") or {}).get("rmse_m"),
+        edge_map_ate_m=(gm.get("ate") or {}).get("rmse_m"), frames=s.get("frames"),
+        dropped=s.get("dropped"), made_keyframes=s.get("keyframes"),
+        acked=link.get("uploaded"), resent=link.get("resent"))
+    return out
+
+
+def _fmt(x: Any, spec: str = "") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
+    """One Markdown row per run_row: what ran, its ATEs, what reached the edge and how the
+    edge's keyframes cover the run (span, frames > 5 s from every edge keyframe), loops."""
+    head = ("| run | trace | policy (upload) | device ATE [m] | edge-map ATE [m] | dropped | "
+            "keyframes | acked by edge | resent | edge kf span [s] | frames > 5 s | "
+            "revisit queries | loops (true) |")
+    lines = [head, "|" + "---|" * head.count(" | ") + "---|"]
+    for r in rows:
+        c = r.get("coverage") or {}
+        made, acked = r.get("made_keyframes"), r.get("acked")
+        share = f" ({100 * acked / made:.0f} %)" if made and acked is not None else ""
+        span = (f"{c['first_kf_s']:.0f}–{c['last_kf_s']:.0f} of {c['trajectory_s']:.0f}"
+                if c else "–")
+        lines.append(
+            f"| {r['run']} | {_fmt(r.get('trace'))} | {_fmt(r.get('policy'))} "
+            f"({_fmt(r.get('upload_policy'))}) | {_fmt(r.get('device_ate_m'), '.3f')} | "
+            f"{_fmt(r.get('edge_map_ate_m'), '.3f')} | {_fmt(r.get('dropped'))} | "
+            f"{_fmt(made)} | {_fmt(acked)}{share} | {_fmt(r.get('resent'))} | {span} | "
+            + (f"{100 * c['far_frames']:.0f} %" if c else "–")
+            + f" | {r['revisit_queries']} | {r['loops']} ({r['true_loops']}) |")
+    return "\n".join(lines)

@@ -50,3 +50,38 @@ def test_coverage_of_uploads_that_stop_half_way() -> None:
     c = upload_coverage(frames, np.arange(0.0, 50.0, 0.5))
     assert c["last_kf_s"] == 49.5 and c["gap_max_s"] == 0.5
     assert abs(c["far_frames"] - (100.0 - 54.5) / 100.0) < 0.01
+
+
+def _write_tum(path, gt: PoseArrays, keep: np.ndarray) -> None:
+    rows = [f"{t:.6f} {p[0]} {p[1]} {p[2]} {q[1]} {q[2]} {q[3]} {q[0]}"
+            for t, p, q in zip(gt.t_s[keep], gt.p[keep], gt.q_wxyz[keep], strict=True)]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_run_row_reads_a_run_folder_and_the_table_shows_what_uploaded(tmp_path) -> None:
+    """A device output folder (summary.json, global_map.txt, trajectory.txt): the row carries
+    the upload policy, the ATEs and the edge's share; the table has one line per run."""
+    import json
+
+    from experiments.loop_audit import markdown_table, run_row
+
+    gt = _two_laps()
+    d = tmp_path / "r123" / "device"
+    d.mkdir(parents=True)
+    _write_tum(d / "trajectory.txt", gt, np.arange(gt.t_s.size))
+    _write_tum(d / "global_map.txt", gt, np.arange(0, gt.t_s.size // 2, 20))   # first lap
+    (d / "summary.json").write_text(json.dumps({
+        "policy": "orbbuf", "upload_policy": "random", "link": {"up_trace": "foot3"},
+        "frames": 800, "dropped": 7, "keyframes": 80, "ate": {"rmse_m": 0.123},
+        "edge_link": {"uploaded": 20, "resent": 2},
+        "global_map": {"loop_t_s": [[1.0, 21.0]], "ate": {"rmse_m": 0.045}}}))
+    r = run_row(d, gt)
+    assert (r["run"], r["policy"], r["upload_policy"], r["trace"]) == (
+        "r123", "orbbuf", "random", "foot3")
+    assert (r["device_ate_m"], r["edge_map_ate_m"], r["acked"], r["made_keyframes"]) == (
+        0.123, 0.045, 20, 80)
+    assert r["coverage"]["last_kf_s"] < 20.0 and abs(r["coverage"]["far_frames"] - 0.4) < 0.01
+    table = markdown_table([r, r]).splitlines()
+    assert len(table) == 4 and table[0].count("|") == table[1].count("|") == table[2].count("|")
+    assert "| r123 | foot3 | orbbuf (random) | 0.123 | 0.045 | 7 | 80 | 20 (25 %) | 2 |" \
+        in table[2]
