@@ -96,6 +96,7 @@ class EdgeService:
             one: TelemetrySink = telemetry if telemetry is not None else NullSink()  # type: ignore[assignment]
             self._tel_factory = lambda _dev: one
         self._tels: dict[str, TelemetrySink] = {}
+        self._loop_emitted: dict[tuple[str, str], int] = {}   # last loop counter sent
         self.clock = clock
         self.maps: dict[str, DeviceMap] = {}
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -194,6 +195,7 @@ class EdgeService:
             loops = m.insert(kf)
             self.counters["stored"] += 1
             self._tel(m, "kf_event", {"kf_id": kf.kf_id, "event": "received"})
+            self._emit_loop_stats(m)
             for lc in loops:
                 self.store.add_loop(kf.device_id, lc.cand_id, lc.query_id,
                                     lc.T_cand_query, lc.inliers)
@@ -211,6 +213,16 @@ class EdgeService:
         ack = KfAck(kf.device_id, np.array([kf.kf_id]), m.version, len(m.kfs))
         self.ep.send(keys.ack(kf.device_id), encode(ack))
         self.counters["acks"] += 1
+
+    def _emit_loop_stats(self, m: DeviceMap) -> None:
+        """The loop funnel's cumulative counters (queries, retrieved, verified, accepted) as
+        telemetry counters `loop_<name>`, each when it changed: a store replay detects no
+        loops, so the evaluation of a compose run takes the funnel from these."""
+        for name, value in m.loop_stats.items():
+            key = (m.device_id, name)
+            if self._loop_emitted.get(key) != value:
+                self._loop_emitted[key] = value
+                self._tel(m, "counter", {"name": f"loop_{name}", "value": value})
 
     def _on_map_ack(self, mack: MapAck) -> None:
         m = self._device(mack.device_id)

@@ -116,8 +116,34 @@ def global_map_from_store(store_path: Path, out_dir: Path, T_B_C: np.ndarray,
         m = load_device_map(store, dev)
     finally:
         store.close()
-    return write_global_map(out_dir, m, T_B_C, groundtruth, mode,
+    info = write_global_map(out_dir, m, T_B_C, groundtruth, mode,
                             source=f"edge store {Path(store_path).name} (replayed)")
+    live = edge_loop_stats(Path(store_path).parent / "telemetry.jsonl", dev)
+    if live is not None:        # the replay detects no loops: the live edge's funnel
+        info["loop_stats"], info["loop_stats_source"] = live, "telemetry.jsonl"
+    return info
+
+
+def edge_loop_stats(telemetry: Path, device_id: str) -> dict[str, int] | None:
+    """The edge's last `loop_<name>` counters for `device_id` in a telemetry.jsonl (written
+    by edge.service at each keyframe), as {queries, retrieved, verified, accepted}; None when
+    the file or the counters are absent. Unreadable lines are skipped."""
+    if not telemetry.is_file():
+        return None
+    out: dict[str, int] = {}
+    with telemetry.open(encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            if '"loop_' not in line:
+                continue
+            try:
+                r = json.loads(line)
+                pl = r["payload"]
+                if (r.get("role"), r.get("kind"), r.get("device_id")) == (
+                        "edge", "counter", device_id) and pl["name"].startswith("loop_"):
+                    out[pl["name"][5:]] = int(pl["value"])
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue
+    return out or None
 
 
 def ensure_global_map(device_dir: Path, sequence: Any, mode: str | None = None,

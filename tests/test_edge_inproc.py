@@ -12,6 +12,8 @@ from edge_helpers import micro_camera, micro_keyframes, upload_messages
 
 from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore
+from evaluation.metrics import write_jsonl
+from experiments.global_map_eval import edge_loop_stats
 from experiments.inproc_edge import InProcEdgeLink
 from traces import Trace, load_trace
 from wire import keys
@@ -50,7 +52,7 @@ def _assert_complete(link: InProcEdgeLink, n: int, restarted: bool = False) -> N
 
 
 @pytest.mark.parametrize("budget", ["oracle", "estimated"])
-def test_loop_uploads_everything_and_merges_maps(budget: str) -> None:
+def test_loop_uploads_everything_and_merges_maps(budget: str, tmp_path) -> None:
     kfs = micro_keyframes()
     dev_tel, edge_tel = ListSink("device", "dev0"), ListSink("edge", "dev0")
     link = InProcEdgeLink(micro_camera(), up=_const(10), share=0.05, budget=budget,
@@ -63,6 +65,15 @@ def test_loop_uploads_everything_and_merges_maps(budget: str) -> None:
         "upload_selection", "link_transfer", "map_merge"}
     assert sum(r.payload["bytes"] for r in dev_tel.of_kind("bytes")) == \
         link.uploader.stats.sent_bytes
+    # the loop funnel reaches the evaluation as counters (a compose run's store replay
+    # detects no loops); written as the collector writes them, read back with garbage around
+    live = link.edge.maps["dev0"].loop_stats
+    assert live["queries"] == len(kfs)
+    tel = tmp_path / "telemetry.jsonl"
+    write_jsonl(tel, edge_tel.records)
+    tel.write_text("{broken\n" + tel.read_text() + '{"kind": "counter"}\n')
+    assert edge_loop_stats(tel, "dev0") == live
+    assert edge_loop_stats(tel, "dev1") is None and edge_loop_stats(tmp_path / "no", "dev0") is None
     if budget == "oracle":                                    # binding budget → ≥ 90 % use
         use = link.uploader.stats.link_use()
         assert use is not None and use >= 0.9, use
