@@ -49,6 +49,10 @@ def register(subparsers: Any) -> None:
                     help="run from an export of the committed HEAD (<results>/snapshots/<rev>) "
                     "so edits made to the work tree meanwhile do not change the code mid-sweep; "
                     "every run records the revision")
+    ps.add_argument("--snapshot-at", default=None, metavar="REV",
+                    help="run from the existing snapshot of revision REV (a prefix of its "
+                    "<results>/snapshots/ folder name): more trials of a sweep at the code "
+                    "its first runs used, so the report pools them (sections are per revision)")
     ps.set_defaults(func=_sweep)
 
     pr = subparsers.add_parser(
@@ -103,12 +107,19 @@ def _sweep(args: argparse.Namespace) -> int:
     from experiments import runner, snapshot
     from experiments.sweeps import SWEEPS, get_sweep
 
-    if args.snapshot and not args.dry_run:
+    if args.snapshot_at and args.snapshot:
+        raise ValueError("--snapshot and --snapshot-at exclude each other")
+    if (args.snapshot or args.snapshot_at) and not args.dry_run:
         import os
         import sys
 
-        snap, rev = snapshot.export_snapshot(results_root() / "snapshots")
-        argv = [a for a in sys.argv[1:] if a != "--snapshot"]
+        if args.snapshot_at:
+            snap, rev = snapshot.find_snapshot(results_root() / "snapshots", args.snapshot_at)
+        else:
+            snap, rev = snapshot.export_snapshot(results_root() / "snapshots")
+        argv = [a for i, a in enumerate(sys.argv[1:]) if a != "--snapshot"
+                and not a.startswith("--snapshot-at")
+                and (i == 0 or sys.argv[i] != "--snapshot-at")]
         for i, a in enumerate(argv[:-1]):           # paths must survive the chdir
             if a == "--db":
                 argv[i + 1] = str(Path(argv[i + 1]).resolve())

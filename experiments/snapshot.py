@@ -53,6 +53,24 @@ def export_snapshot(dest_root: Path) -> tuple[Path, str]:
     return dest, rev
 
 
+def find_snapshot(dest_root: Path, rev_prefix: str) -> tuple[Path, str]:
+    """The exported snapshot whose folder name starts with `rev_prefix` (≥ 7 characters):
+    (folder, full revision from git, else the folder name). ValueError listing the snapshots when
+    none or several match."""
+    have = sorted(p.name for p in dest_root.glob("*") if (p / "adaptslam" / "cli.py").is_file()
+                  ) if dest_root.is_dir() else []
+    if len(rev_prefix) < 7:
+        raise ValueError(f"--snapshot-at {rev_prefix!r}: give at least 7 hex digits")
+    hits = [h for h in have if h.startswith(rev_prefix[:12])]
+    if len(hits) != 1:
+        raise ValueError(f"--snapshot-at {rev_prefix!r}: {len(hits)} snapshots match in "
+                         f"{dest_root} (have: {', '.join(have) or 'none'})")
+    full = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{hits[0]}^{{commit}}"],
+                          cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=10)
+    # the runs record the full revision, as an --snapshot sweep does (report sections key on it)
+    return dest_root / hits[0], full.stdout.strip() if full.returncode == 0 else hits[0]
+
+
 def snapshot_env(rev: str) -> dict[str, str]:
     """Environment for a process running from a snapshot: the same data/results folders."""
     from adaptslam.paths import results_root, shared_root
