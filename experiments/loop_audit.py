@@ -137,9 +137,13 @@ def run_row(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
     link = s.get("edge_link") or {}
     link = link.get("uploader", link)           # in-process runs nest the uploader's counters
     gm = s.get("global_map") or {}
+    trace = (s.get("link") or {}).get("up_trace")
+    stack = d.parent / "stack.json"          # a compose run's stack record names its trace
+    if trace is None and stack.is_file():
+        trace = json.loads(stack.read_text(encoding="utf-8")).get("trace")
     out.update(
         run=d.parent.name if d.name == "device" else d.name, policy=s.get("policy"),
-        upload_policy=s.get("upload_policy"), trace=(s.get("link") or {}).get("up_trace"),
+        upload_policy=s.get("upload_policy"), trace=trace,
         device_ate_m=(s.get("ate") or {}).get("rmse_m"),
         edge_map_ate_m=(gm.get("ate") or {}).get("rmse_m"), frames=s.get("frames"),
         dropped=s.get("dropped"), made_keyframes=s.get("keyframes"),

@@ -81,6 +81,12 @@ def test_run_row_reads_a_run_folder_and_the_table_shows_what_uploaded(tmp_path) 
     assert (r["device_ate_m"], r["edge_map_ate_m"], r["acked"], r["made_keyframes"]) == (
         0.123, 0.045, 20, 80)
     assert r["coverage"]["last_kf_s"] < 20.0 and abs(r["coverage"]["far_frames"] - 0.4) < 0.01
+    # a compose run's summary (older code) names no link: its stack record gives the trace
+    s = json.loads((d / "summary.json").read_text())
+    del s["link"]
+    (d / "summary.json").write_text(json.dumps(s))
+    (d.parent / "stack.json").write_text(json.dumps({"trace": "foot5"}))
+    assert run_row(d, gt)["trace"] == "foot5"
     table = markdown_table([r, r]).splitlines()
     assert len(table) == 4 and table[0].count("|") == table[1].count("|") == table[2].count("|")
     assert "| r123 | foot3 | orbbuf (random) | 0.123 | 0.045 | 7 | 80 | 20 (25 %) | 2 |" \
