@@ -152,6 +152,11 @@ services:
       # alone sets only run.policy, so every compose run uploaded with adaptslam before
       - --set
       - upload.policy=${ADAPTSLAM_POLICY:-adaptslam}
+      # the trial's seed (Random policy, run): sweeps run trials as seeds 0..N-1
+      - --set
+      - run.seed=${ADAPTSLAM_SEED:-0}
+      - --set
+      - selection.seed=${ADAPTSLAM_SEED:-0}
       - --set
       - link.up_trace=${ADAPTSLAM_TRACE:-foot1}
       - --set

@@ -384,6 +384,12 @@ def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int 
     from evaluation.store import ResultsStore
 
     t0 = time.monotonic()
+    tuned = [s for s in specs if s.edge == "compose" and s.overrides]
+    if tuned:   # scripts/run-trace.sh passes no config overrides: never run them silently
+        raise SweepUnavailableError(
+            f"{tuned[0].describe()}: overrides {list(tuned[0].overrides)} cannot reach a "
+            "compose run (scripts/run-trace.sh takes trace, sequence, policy, mode, seed, "
+            "share and time scale only)")
     if any(s.edge == "compose" for s in specs):
         why = compose_available()
         if why:

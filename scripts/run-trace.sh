@@ -7,7 +7,7 @@
 #               bruteforce orbslam3                           MODE      stereo | stereo-inertial
 #
 # Environment: LINK_SCALE (share of the trace for SLAM, default 0.01), TIME_SCALE (default 0.1: this Python device tracks at 3-10 fps and local BA stalls tracking),
-# DELAY_MS (one-way, default 20), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
+# DELAY_MS (one-way, default 20), SEED (trial seed: run.seed and selection.seed, default 0), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
 # RUN_TIMEOUT_S (default 3600), ADAPTSLAM_BIN (venv bin folder), ADAPTSLAM_SHARED / ADAPTSLAM_CACHE / ADAPTSLAM_RESULTS
 # (host folders), PROBE=1 (data-path probe instead of SLAM), NO_DOCKER=1 (in-process path).
 # Steps: check the names, build missing images (make images), render the sequence if it is not
@@ -29,6 +29,8 @@ export ADAPTSLAM_SHARED=${ADAPTSLAM_SHARED:-$(cd "$project/.." && pwd)/shared}
 export ADAPTSLAM_CACHE=${ADAPTSLAM_CACHE:-$project/data}
 export ADAPTSLAM_RESULTS=${ADAPTSLAM_RESULTS:-$project/results}
 LINK_SCALE=${LINK_SCALE:-0.01} TIME_SCALE=${TIME_SCALE:-0.1} DELAY_MS=${DELAY_MS:-20}
+SEED=${SEED:-0}
+case "$SEED" in ''|*[!0-9]*) die "SEED must be a non-negative integer (got '$SEED')" 2 ;; esac
 
 # ---- 1. names (one clear line each, exit 2)
 err=$("$BIN/adaptslam" traces info "$TRACE" 2>&1 >/dev/null) ||
@@ -73,7 +75,8 @@ if [ -n "$why" ]; then
       "(adaptslam run --edge inproc, same trace applied to message delivery)"
   mkdir -p "$run_dir"
   "$BIN/adaptslam" run --sequence "$SEQUENCE" --policy "$POLICY" --mode "$MODE" --edge inproc \
-    --out "$run_dir/device" --set "upload.policy=$POLICY" --set "link.share=$LINK_SCALE" \
+    --out "$run_dir/device" --set "upload.policy=$POLICY" --set "run.seed=$SEED" \
+    --set "selection.seed=$SEED" --set "link.share=$LINK_SCALE" \
     --set "link.up_trace=$TRACE" --set "link.down_trace=$TRACE" --set "link.time_scale=$TIME_SCALE" ||
     { echo "in-process run failed" >"$run_dir/INCOMPLETE"; die "the in-process run failed"; }
   "$BIN/adaptslam" report --run-dir "$run_dir/device" --out "$run_dir" --run-id "$RUN_ID" ||
@@ -96,6 +99,6 @@ export ADAPTSLAM_APP_IMAGE ADAPTSLAM_NETEM_IMAGE ADAPTSLAM_EVAL_IMAGE
 probe=()
 [ "${PROBE:-0}" = 1 ] && probe=(--probe)
 exec "$BIN/python" scripts/stack.py --run-id "$RUN_ID" --trace "$TRACE" --sequence "$SEQUENCE" \
-  --policy "$POLICY" --mode "$MODE" --link-scale "$LINK_SCALE" --time-scale "$TIME_SCALE" \
+  --policy "$POLICY" --mode "$MODE" --seed "$SEED" --link-scale "$LINK_SCALE" --time-scale "$TIME_SCALE" \
   --delay-ms "$DELAY_MS" --timeout "${RUN_TIMEOUT_S:-3600}" --shared "$ADAPTSLAM_SHARED" \
   --cache "$ADAPTSLAM_CACHE" --results "$ADAPTSLAM_RESULTS" "${probe[@]}"

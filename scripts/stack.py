@@ -265,6 +265,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> dict[str, Any]:
         "ADAPTSLAM_NET_PREFIX": prefix, "ADAPTSLAM_RUN_ID": args.run_id,
         "ADAPTSLAM_TRACE": args.trace, "ADAPTSLAM_SEQUENCE": args.sequence,
         "ADAPTSLAM_POLICY": args.policy, "ADAPTSLAM_MODE": args.mode,
+        "ADAPTSLAM_SEED": str(args.seed),
         "ADAPTSLAM_LINK_SCALE": str(args.link_scale), "ADAPTSLAM_TIME_SCALE": str(args.time_scale),
         "ADAPTSLAM_DELAY_MS": str(args.delay_ms), "ADAPTSLAM_EVAL_TIMEOUT_S": str(args.timeout),
         "ADAPTSLAM_HOST_SHARED": str(args.shared), "ADAPTSLAM_HOST_CACHE": str(args.cache),
@@ -284,7 +285,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> dict[str, Any]:
     rec: dict[str, Any] = {"run_id": args.run_id, "project": project, "net_prefix": prefix,
                            "compose": " ".join(stack.cmd[:2]), "probe": args.probe,
                            "trace": args.trace, "sequence": args.sequence,
-                           "policy": args.policy, "mode": args.mode,
+                           "policy": args.policy, "mode": args.mode, "seed": args.seed,
                            "link_scale": args.link_scale, "time_scale": args.time_scale,
                            "images": {k: env[k] for k in env if k.endswith("_IMAGE")}}
     failure, counters, t0 = None, {}, time.monotonic()
@@ -401,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sequence", required=True)
     p.add_argument("--policy", required=True)
     p.add_argument("--mode", required=True)
+    p.add_argument("--seed", type=int, default=0, help="trial seed (run.seed, selection.seed)")
     p.add_argument("--link-scale", type=float, default=1.0)
     p.add_argument("--time-scale", type=float, default=1.0)
     p.add_argument("--delay-ms", type=float, default=20.0)

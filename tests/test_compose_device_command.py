@@ -25,13 +25,14 @@ def _device_argv(env: dict[str, str]) -> list[str]:
 
 
 def test_compose_device_uploads_with_the_run_policy() -> None:
-    argv = _device_argv({"ADAPTSLAM_POLICY": "random"})
+    argv = _device_argv({"ADAPTSLAM_POLICY": "random", "ADAPTSLAM_SEED": "3"})
     sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
-    ov = [s for s in sets if s.startswith(("upload.", "run.", "link."))]
+    ov = [s for s in sets if s.startswith(("upload.", "run.", "link.", "selection."))]
     i = argv.index("--policy")
     ov.append(f"run.policy={argv[i + 1]}")
     cfg = config_from_dict({}, ov)
     assert cfg.run.policy == "random" and cfg.upload.policy == "random"
+    assert cfg.run.seed == 3 and cfg.selection.seed == 3      # the trial's seed, not always 0
 
 
 def test_in_process_path_uploads_with_the_run_policy(tmp_path: Path) -> None:
@@ -47,7 +48,7 @@ def test_in_process_path_uploads_with_the_run_policy(tmp_path: Path) -> None:
         exe = bin_dir / name
         exe.write_text(f'#!/bin/sh\necho "{name} $*" >> "{log}"\n')
         exe.chmod(0o755)
-    env = dict(os.environ, NO_DOCKER="1", ADAPTSLAM_BIN=str(bin_dir),
+    env = dict(os.environ, NO_DOCKER="1", ADAPTSLAM_BIN=str(bin_dir), SEED="2",
                ADAPTSLAM_RESULTS=str(tmp_path / "results"), RUN_ID="t")
     p = subprocess.run(["scripts/run-trace.sh", "foot1", "V102", "orbbuf", "stereo"], cwd=ROOT,
                        env=env, capture_output=True, text=True, timeout=60)
@@ -58,3 +59,4 @@ def test_in_process_path_uploads_with_the_run_policy(tmp_path: Path) -> None:
     ov.append(f"run.policy={run[run.index('--policy') + 1]}")
     cfg = config_from_dict({}, ov)
     assert cfg.run.policy == "orbbuf" and cfg.upload.policy == "orbbuf"
+    assert cfg.run.seed == 2 and cfg.selection.seed == 2

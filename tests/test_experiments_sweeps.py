@@ -183,6 +183,16 @@ def test_fig6_without_the_testbed_fails_clearly(tmp_path: Path) -> None:
     assert not (tmp_path / "runs").exists()
 
 
+def test_compose_runs_refuse_overrides_they_cannot_apply(tmp_path: Path) -> None:
+    import dataclasses
+
+    spec = dataclasses.replace(get_sweep("fig6").expand(trials=1)[0],
+                               overrides=("upload.candidate_horizon_s=10",))
+    with pytest.raises(runner.SweepUnavailableError, match=r"candidate_horizon_s=10.*cannot"):
+        runner.run_specs([spec], tmp_path / "r.sqlite", tmp_path / "runs", progress=False)
+    assert not (tmp_path / "runs").exists()
+
+
 def test_timeouts_kill_the_run_and_are_recorded(tmp_path: Path) -> None:
     spec = get_sweep("table1").expand(trials=1, sequences=("euroc-micro",),
                                       policies=("random",), edge="none")[0]
