@@ -52,7 +52,8 @@ def load_rows(store: Any) -> list[dict[str, Any]]:
         rows.append({"run_id": r["run_id"], "status": r["status"], "spec": spec,
                      "metrics": mets, "error": r["extra"].get("error"),
                      "seconds": r["extra"].get("seconds"),
-                     "code_rev": r["extra"].get("code_rev") or UNPINNED})
+                     "code_rev": r["extra"].get("code_rev") or UNPINNED,
+                     "source_dir": r["extra"].get("source_dir")})
     return rows
 
 
@@ -335,6 +336,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
         files.insert(0, f"{img_rel}/{name}")
     if files:
         L += [""] + [f"![{f}]({f})" for f in files]
+    L += _audit_section(rows)
     L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
           "|---|---|---|---|---|---|---|"]
     results = []
@@ -373,6 +375,42 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                   f"; CPU time (device process) mean {np.mean(cpu):.0f} s over {len(cpu)} runs"
                   if cpu else "") + "."]
     return [*L, ""], results
+
+
+def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
+    """Per run with an edge map on disk (its device folder's global_map.txt): the loop audit
+    (experiments.loop_audit.run_row): what reached the edge, how it covers the run, loops."""
+    from experiments.loop_audit import markdown_table, run_row
+    from sequences import load_sequence
+
+    done = [r for r in rows if r["status"] == "complete" and r.get("source_dir")
+            and (Path(r["source_dir"]) / "global_map.txt").is_file()]
+    if not done:
+        return []
+    gts: dict[str, Any] = {}
+    audited, errors = [], 0
+    for r in sorted(done, key=lambda r: (_canon(r["spec"]["constraint"]),
+                                         r["spec"]["policy"], r["spec"]["seed"])):
+        s = r["spec"]
+        try:
+            if s["sequence"] not in gts:
+                gts[s["sequence"]] = load_sequence(s["sequence"]).groundtruth
+            a = run_row(r["source_dir"], gts[s["sequence"]])
+        except (ValueError, OSError, KeyError):
+            errors += 1
+            continue
+        a["run"] = f"`{r['run_id']}` seed {s['seed']}"
+        if a.get("upload_policy") is None:       # code whose summary did not record it
+            a["upload_policy"] = f"{s.get('upload_policy')}*"
+        audited.append(a)
+    if not audited:
+        return []
+    return ["", "<details><summary>Edge map per run (`adaptslam loop-audit --markdown`: acked "
+            "= keyframes the edge stored; span = edge keyframes' times; frames > 5 s = device "
+            f"frames more than 5 s from every edge keyframe; {len(audited)} runs"
+            + (f", {errors} not auditable" if errors else "") + ")</summary>", "",
+            markdown_table(audited), "", "\\* upload policy from the run's spec: the run's "
+            "summary does not record it.", "", "</details>"]
 
 
 def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None = None,

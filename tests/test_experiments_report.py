@@ -154,3 +154,42 @@ def test_ablation_runs_are_not_pooled_into_the_figure(tmp_path: Path) -> None:
     for name, v in (("fig5", 0.2), ("fig5-horizon", 0.05)):
         got = [r for rs in sweep_rows(get_sweep(name), rows).values() for r in rs]
         assert [r["metrics"]["ate_rmse"] for r in got] == [v], name
+
+
+def test_edge_runs_get_a_per_run_audit_table(tmp_path: Path) -> None:
+    """A fig6 run whose device folder holds an edge map: the section lists it with its
+    coverage (the edge map stops half way) and the upload policy the run recorded."""
+    import json
+
+    from evaluation.ate import as_pose_arrays
+    from sequences import load_sequence
+
+    gt = as_pose_arrays(load_sequence("V102").groundtruth)
+    dev = tmp_path / "run" / "device"
+    dev.mkdir(parents=True)
+
+    def tum(path: Path, idx: np.ndarray) -> None:
+        path.write_text("".join(
+            f"{gt.t_s[i]:.9f} {gt.p[i, 0]} {gt.p[i, 1]} {gt.p[i, 2]} {gt.q_wxyz[i, 1]} "
+            f"{gt.q_wxyz[i, 2]} {gt.q_wxyz[i, 3]} {gt.q_wxyz[i, 0]}\n" for i in idx))
+
+    n = gt.t_s.size
+    tum(dev / "trajectory.txt", np.arange(0, n, 10))
+    tum(dev / "global_map.txt", np.arange(0, n // 2, 100))
+    (dev / "summary.json").write_text(json.dumps({
+        "policy": "orbbuf", "upload_policy": "orbbuf", "link": {"up_trace": "foot1"},
+        "keyframes": 200, "dropped": 3, "ate": {"rmse_m": 0.2},
+        "edge_link": {"uploaded": 20, "resent": 0},
+        "global_map": {"loop_t_s": [], "ate": {"rmse_m": 0.05}}}))
+    s = get_sweep("fig6").expand(trials=1, policies=("orbbuf",), constraints=("foot1",))[0]
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        rid = st.add_run({**store_meta(s), "status": "complete", "code_rev": "a1",
+                          "source_dir": str(dev)})
+        st.add_metrics(rid, {"ate_rmse": (0.2, "m")})
+    md = Path(write_paper_report(db, tmp_path / "p", sweeps=["fig6"])["report"]).read_text()
+    assert "Edge map per run" in md and "1 runs)" in md
+    row = next(ln for ln in md.splitlines() if ln.startswith(f"| `{rid}` seed 0 |"))
+    assert "| foot1 | orbbuf (orbbuf) | 0.200 | 0.050 | 3 | 200 | 20 (10 %) | 0 | 0–" in row
+    far = float(row.split("|")[11].strip().rstrip(" %"))
+    assert 40 <= far <= 50, row                  # the second half is far from the edge map
