@@ -161,6 +161,10 @@ services:
       - link.up_trace=${ADAPTSLAM_TRACE:-foot1}
       - --set
       - link.down_trace=${ADAPTSLAM_TRACE:-foot1}
+      # a sweep's extra overrides (e.g. an ablation), one KEY=VALUE per line; scripts/stack.py
+      # writes the file (empty without any) before the stack starts
+      - --set-file
+      - /results/${ADAPTSLAM_RUN_ID:-run}/device-sets.txt
     depends_on:
       edge: {condition: service_healthy}
       evaluation: {condition: service_healthy}

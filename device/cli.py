@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="YAML")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. --set selection.H=3 (repeatable)")
+    p.add_argument("--set-file", type=Path, default=None, metavar="FILE",
+                   help="more overrides, one KEY=VALUE per line ('#' comments), applied after "
+                   "--set (the compose testbed passes a sweep's overrides this way)")
     p.add_argument("--record-graph", type=Path, default=None, metavar="FILE",
                    help="write the pose graph (edge list + keyframe stream) as JSON")
     p.add_argument("--inline-mapping", action="store_true",
@@ -50,8 +53,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_main)
 
 
+def read_set_file(path: Path) -> list[str]:
+    """KEY=VALUE lines of an overrides file (blank lines and '#' comments skipped);
+    ValueError naming the file and line for anything else."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the overrides file ({e.strerror})") from None
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if "=" not in line or not line.split("=", 1)[0].strip():
+            raise ValueError(f"{path}:{n}: expected KEY=VALUE, got {line[:80]!r}")
+        out.append(line)
+    return out
+
+
 def _overrides(args: argparse.Namespace) -> list[str]:
     o = list(args.set)
+    if getattr(args, "set_file", None) is not None:
+        o += read_set_file(args.set_file)
     for field, val in (("sequence", args.sequence), ("mode", args.mode),
                        ("policy", args.policy), ("edge", args.edge),
                        ("max_frames", args.max_frames)):

@@ -172,14 +172,16 @@ def compose_available() -> str | None:
 def compose_command(spec: RunSpec, out_dir: Path, timeout_s: float = DEFAULT_TIMEOUT_S
                     ) -> tuple[list[str], dict[str, str]]:
     """`scripts/run-trace.sh TRACE SEQUENCE POLICY MODE` (as `make run-trace` calls it) with
-    RUN_ID = the run key, LINK_SCALE = share, TIME_SCALE, RUN_TIMEOUT_S in its environment
-    (also SEED OUT_DIR MAX_FRAMES for scripts that read them). Output: <results>/<key>/."""
+    RUN_ID = the run key, LINK_SCALE = share, TIME_SCALE, RUN_TIMEOUT_S, SEED and DEVICE_SETS
+    (the spec's config overrides, one per line) in its environment (also OUT_DIR MAX_FRAMES
+    for scripts that read them). Output: <results>/<key>/."""
     env = dict(os.environ, TRACE=str(spec.constraint.trace), SEQUENCE=spec.sequence,
                POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=spec.key,
                OUT_DIR=str(out_dir), SHARE=str(spec.share), LINK_SCALE=str(spec.share),
                TIME_SCALE=str(spec.time_scale), RUN_TIMEOUT_S=str(int(timeout_s)))
     if spec.max_frames is not None:
         env["MAX_FRAMES"] = str(spec.max_frames)
+    env["DEVICE_SETS"] = "\n".join(spec.overrides)    # → the device's --set-file
     # this interpreter's venv: a sweep running from a snapshot (no .venv of its own) must
     # still find the tools and the pip that builds the app image
     bin_dir = Path(sys.executable).parent
@@ -384,12 +386,6 @@ def run_specs(specs: Sequence[RunSpec], db: Path, runs_root: Path, *, jobs: int 
     from evaluation.store import ResultsStore
 
     t0 = time.monotonic()
-    tuned = [s for s in specs if s.edge == "compose" and s.overrides]
-    if tuned:   # scripts/run-trace.sh passes no config overrides: never run them silently
-        raise SweepUnavailableError(
-            f"{tuned[0].describe()}: overrides {list(tuned[0].overrides)} cannot reach a "
-            "compose run (scripts/run-trace.sh takes trace, sequence, policy, mode, seed, "
-            "share and time scale only)")
     if any(s.edge == "compose" for s in specs):
         why = compose_available()
         if why:

@@ -289,6 +289,16 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "budget below the keyframe rate AdaptSLAM's connected greedy back-fills the oldest "
           "gap and the edge map lags the device (80 Mbit/s: keyframes of 0-44 s of 83.5 s "
           "uploaded). This asks whether a freshness horizon changes the comparison"),
+    Sweep("fig6-horizon", "Ablation (not in the paper): Fig. 6 with upload candidates "
+          "limited to keyframes of the last 10 s",
+          "both", ("V102",), (STEREO,), ("orbbuf", "adaptslam"),
+          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          edge="compose", time_scale=0.25, share=FIG6_SHARE,
+          overrides=("upload.candidate_horizon_s=10",),
+          notes="as fig6; at 0.25x playback the device makes about 5 keyframes per sequence "
+          "second and both AdaptSLAM and ORBBuf, choosing among every keyframe not on the "
+          "edge, grow a contiguous chain from the start (edge map ends near 42 s of 84 s); "
+          "this asks how they compare when candidates are fresh"),
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),

@@ -7,7 +7,8 @@
 #               bruteforce orbslam3                           MODE      stereo | stereo-inertial
 #
 # Environment: LINK_SCALE (share of the trace for SLAM, default 0.01), TIME_SCALE (default 0.1: this Python device tracks at 3-10 fps and local BA stalls tracking),
-# DELAY_MS (one-way, default 20), SEED (trial seed: run.seed and selection.seed, default 0), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
+# DELAY_MS (one-way, default 20), SEED (trial seed: run.seed and selection.seed, default 0),
+# DEVICE_SETS (extra device config overrides, one KEY=VALUE per line), RUN_ID (default <time>-<trace>-<sequence>-<policy>-<mode>),
 # RUN_TIMEOUT_S (default 3600), ADAPTSLAM_BIN (venv bin folder), ADAPTSLAM_SHARED / ADAPTSLAM_CACHE / ADAPTSLAM_RESULTS
 # (host folders), PROBE=1 (data-path probe instead of SLAM), NO_DOCKER=1 (in-process path).
 # Steps: check the names, build missing images (make images), render the sequence if it is not
@@ -31,6 +32,13 @@ export ADAPTSLAM_RESULTS=${ADAPTSLAM_RESULTS:-$project/results}
 LINK_SCALE=${LINK_SCALE:-0.01} TIME_SCALE=${TIME_SCALE:-0.1} DELAY_MS=${DELAY_MS:-20}
 SEED=${SEED:-0}
 case "$SEED" in ''|*[!0-9]*) die "SEED must be a non-negative integer (got '$SEED')" 2 ;; esac
+# DEVICE_SETS: extra device config overrides, one KEY=VALUE per line (a sweep's ablation)
+dev_sets=() stack_sets=()
+while IFS= read -r kv; do
+  [ -z "${kv// }" ] && continue
+  case "$kv" in ?*=*) ;; *) die "DEVICE_SETS: expected KEY=VALUE lines, got '$kv'" 2 ;; esac
+  dev_sets+=(--set "$kv") stack_sets+=(--device-set "$kv")
+done <<<"${DEVICE_SETS:-}"
 
 # ---- 1. names (one clear line each, exit 2)
 err=$("$BIN/adaptslam" traces info "$TRACE" 2>&1 >/dev/null) ||
@@ -77,7 +85,8 @@ if [ -n "$why" ]; then
   "$BIN/adaptslam" run --sequence "$SEQUENCE" --policy "$POLICY" --mode "$MODE" --edge inproc \
     --out "$run_dir/device" --set "upload.policy=$POLICY" --set "run.seed=$SEED" \
     --set "selection.seed=$SEED" --set "link.share=$LINK_SCALE" \
-    --set "link.up_trace=$TRACE" --set "link.down_trace=$TRACE" --set "link.time_scale=$TIME_SCALE" ||
+    --set "link.up_trace=$TRACE" --set "link.down_trace=$TRACE" --set "link.time_scale=$TIME_SCALE" \
+    "${dev_sets[@]}" ||
     { echo "in-process run failed" >"$run_dir/INCOMPLETE"; die "the in-process run failed"; }
   "$BIN/adaptslam" report --run-dir "$run_dir/device" --out "$run_dir" --run-id "$RUN_ID" ||
     { echo "report failed" >"$run_dir/INCOMPLETE"; die "the report failed"; }
@@ -101,4 +110,4 @@ probe=()
 exec "$BIN/python" scripts/stack.py --run-id "$RUN_ID" --trace "$TRACE" --sequence "$SEQUENCE" \
   --policy "$POLICY" --mode "$MODE" --seed "$SEED" --link-scale "$LINK_SCALE" --time-scale "$TIME_SCALE" \
   --delay-ms "$DELAY_MS" --timeout "${RUN_TIMEOUT_S:-3600}" --shared "$ADAPTSLAM_SHARED" \
-  --cache "$ADAPTSLAM_CACHE" --results "$ADAPTSLAM_RESULTS" "${probe[@]}"
+  --cache "$ADAPTSLAM_CACHE" --results "$ADAPTSLAM_RESULTS" "${stack_sets[@]}" "${probe[@]}"

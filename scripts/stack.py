@@ -286,6 +286,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> dict[str, Any]:
                            "compose": " ".join(stack.cmd[:2]), "probe": args.probe,
                            "trace": args.trace, "sequence": args.sequence,
                            "policy": args.policy, "mode": args.mode, "seed": args.seed,
+                           "device_sets": args.device_set,
                            "link_scale": args.link_scale, "time_scale": args.time_scale,
                            "images": {k: env[k] for k in env if k.endswith("_IMAGE")}}
     failure, counters, t0 = None, {}, time.monotonic()
@@ -403,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--policy", required=True)
     p.add_argument("--mode", required=True)
     p.add_argument("--seed", type=int, default=0, help="trial seed (run.seed, selection.seed)")
+    p.add_argument("--device-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra device config override (repeatable): written to "
+                   "<run>/device-sets.txt, which the device reads with --set-file")
     p.add_argument("--link-scale", type=float, default=1.0)
     p.add_argument("--time-scale", type=float, default=1.0)
     p.add_argument("--delay-ms", type=float, default=20.0)
@@ -417,9 +421,15 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     # make's/CI's SIGTERM takes the same clean-up path as Ctrl-C (containers always removed)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    bad = [o for o in args.device_set if "=" not in o or not o.split("=", 1)[0].strip()]
+    if bad:
+        p.error(f"--device-set expects KEY=VALUE, got {bad[0]!r}")
     run_dir = args.results / args.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "INCOMPLETE").write_text("running\n")
+    (run_dir / "device-sets.txt").write_text(
+        "# device config overrides of this run (scripts/stack.py --device-set)\n"
+        + "".join(f"{o}\n" for o in args.device_set))
     started = time.time() - 5
     try:
         rec = run_stack(args, run_dir)

@@ -183,14 +183,18 @@ def test_fig6_without_the_testbed_fails_clearly(tmp_path: Path) -> None:
     assert not (tmp_path / "runs").exists()
 
 
-def test_compose_runs_refuse_overrides_they_cannot_apply(tmp_path: Path) -> None:
+def test_compose_runs_carry_seed_and_overrides(tmp_path: Path) -> None:
+    """A compose spec's trial seed and config overrides reach run-trace.sh (SEED,
+    DEVICE_SETS: one override per line, which the device reads with --set-file)."""
     import dataclasses
 
-    spec = dataclasses.replace(get_sweep("fig6").expand(trials=1)[0],
-                               overrides=("upload.candidate_horizon_s=10",))
-    with pytest.raises(runner.SweepUnavailableError, match=r"candidate_horizon_s=10.*cannot"):
-        runner.run_specs([spec], tmp_path / "r.sqlite", tmp_path / "runs", progress=False)
-    assert not (tmp_path / "runs").exists()
+    spec = dataclasses.replace(get_sweep("fig6").expand(trials=2)[-1],
+                               overrides=("upload.candidate_horizon_s=10", "selection.H=3"))
+    cmd, env = runner.compose_command(spec, tmp_path / "device")
+    assert cmd[-4:] == ["foot5", "V102", spec.policy, "stereo"] and cmd[1].endswith(
+        "run-trace.sh")
+    assert env["SEED"] == "1" and env["RUN_ID"] == spec.key
+    assert env["DEVICE_SETS"].splitlines() == ["upload.candidate_horizon_s=10", "selection.H=3"]
 
 
 def test_timeouts_kill_the_run_and_are_recorded(tmp_path: Path) -> None:
