@@ -113,6 +113,10 @@ class RunConfig:
     # local mapping fuses each new keyframe's points with its neighbours' (slam.point_fusion;
     # ORB-SLAM3 SearchInNeighbors); False = every keyframe keeps its own points (ablation)
     point_fusion: bool = True
+    # slowed playback (link.time_scale s < 1, e.g. Fig. 6's 0.25): local mapping counts as
+    # busy for its wall time / s, so keyframes come at the cadence of a device this fast at
+    # 1× (ORB-SLAM3 inserts when mapping is idle; at 0.25× it idles 4× as often). Off: as before
+    paced_mapping: bool = False
 
 
 @dataclass

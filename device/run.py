@@ -160,6 +160,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                          ba_process=run.local_mapping_thread and run.local_ba_process,
                          fusion=run.point_fusion,
                          candidate_rule=cfg.selection.local_candidates)
+    if run.paced_mapping and run.realtime and 0.0 < cfg.link.time_scale < 1.0:
+        mapper.busy_stretch = 1.0 / cfg.link.time_scale
     if run.local_mapping_thread:
         mapper.start()
     imu: ImuFrontend | None = None
@@ -311,6 +313,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
         "latency_ms": {k: percentiles(v) for k, v in lat.items()},
         "local_mapping": {
             "processed": len(lm_stats), "errors": mapper.errors,
+            "busy_stretch": mapper.busy_stretch,
             "skipped_queued": mapper.n_skipped, "ba_aborted": mapper.n_aborted,
             "ba_rejected": mapper.n_rejected,
             "selection_ms": percentiles(s.selection_ms for s in ran),

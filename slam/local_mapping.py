@@ -88,6 +88,10 @@ class LocalMapper:
         self._q: queue.Queue[int | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._busy = threading.Event()
+        # > 1: after each keyframe the mapper still counts as busy for (stretch − 1) × its
+        # wall time (a device this much slower; device.run sets 1 / link.time_scale)
+        self.busy_stretch = 1.0
+        self._busy_until = 0.0            # time.monotonic() until which it counts as busy
         self.graph_lock = threading.RLock()
         self.ba_process = ba_process      # solve local BA in a worker process
         self._worker: BAWorker | None = None
@@ -131,7 +135,8 @@ class LocalMapper:
 
     @property
     def idle(self) -> bool:
-        return self._q.empty() and not self._busy.is_set()
+        return (self._q.empty() and not self._busy.is_set()
+                and time.monotonic() >= self._busy_until)
 
     def wait_idle(self, timeout_s: float = 60.0) -> bool:
         """Block until the queue is drained (True) or timeout."""
@@ -158,9 +163,13 @@ class LocalMapper:
             if kf_id is None:
                 return
             self._busy.set()
+            t0 = time.monotonic()
             try:
                 self._safe_process(kf_id)
             finally:
+                if self.busy_stretch > 1.0:
+                    now = time.monotonic()
+                    self._busy_until = now + (now - t0) * (self.busy_stretch - 1.0)
                 self._busy.clear()
 
     def _safe_process(self, kf_id: int) -> LocalMapStats:
