@@ -299,6 +299,15 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "second and both AdaptSLAM and ORBBuf, choosing among every keyframe not on the "
           "edge, grow a contiguous chain from the start (edge map ends near 42 s of 84 s); "
           "this asks how they compare when candidates are fresh"),
+    Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
+          "device (run.paced_mapping) and Fig. 5's share",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          edge="compose", time_scale=0.25, share=BANDWIDTH_SHARE,
+          overrides=("run.paced_mapping=true",),
+          notes="as fig6, but the keyframe rule sees local mapping busy for its wall time × 4, "
+          "so the 0.25× device inserts keyframes at the 1× cadence (fig6 makes ≈ 2.7-3× as "
+          "many) and the trace share is fig5's 0.003 instead of FIG6_SHARE"),
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),
