@@ -318,7 +318,8 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
                     ("wall_s", "s"), ("dropped", "frames"), ("lost", "frames")):
         if isinstance(s.get(k), int | float):
             out[f"summary.{k}"] = (float(s[k]), unit)
-    up = (s.get("edge_link") or {}).get("uploader") or {}
+    link = s.get("edge_link") or {}
+    up = link.get("uploader", link)    # in-process runs nest the uploader; compose: flat
     if isinstance(up.get("keyframes"), int | float) and up["keyframes"]:
         out["summary.kf_uploaded_fraction"] = (float(up.get("uploaded", 0)) / up["keyframes"], "")
         out["summary.bytes_up"] = (float(up.get("sent_bytes", 0)), "B")

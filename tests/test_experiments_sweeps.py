@@ -226,3 +226,18 @@ def test_ablation_overrides_reach_the_config_and_the_key() -> None:
     assert runner.spec_config(spec)["upload"]["candidate_horizon_s"] == 10.0
     plain = replace(spec, overrides=())
     assert plain.key != spec.key and "overrides" not in plain.spec_dict()
+
+
+def test_uploaded_fraction_of_flat_and_nested_link_summaries(tmp_path: Path) -> None:
+    """A compose run's summary has the uploader's counters at edge_link (flat), an in-process
+    run's under edge_link.uploader: both give summary.kf_uploaded_fraction."""
+    import json
+
+    for i, link in enumerate(({"uploaded": 20, "keyframes": 80, "sent_bytes": 8e5},
+                              {"uploader": {"uploaded": 20, "keyframes": 80, "sent_bytes": 8e5},
+                               "edge": {}})):
+        d = tmp_path / str(i)
+        d.mkdir()
+        (d / "summary.json").write_text(json.dumps({"edge_link": link}))
+        m = runner.summary_metrics(d)
+        assert m["summary.kf_uploaded_fraction"] == (0.25, "") and m["summary.bytes_up"][0] == 8e5
