@@ -195,9 +195,9 @@ def _loop_audit(args: argparse.Namespace) -> int:
     import json
 
     from experiments.loop_audit import AuditParams, audit_run, markdown_table, run_row
-    from sequences import load_sequence
+    from sequences import load_groundtruth
 
-    gt = load_sequence(args.sequence).groundtruth
+    gt = load_groundtruth(args.sequence)
     p = AuditParams(gap_s=args.gap_s, radius_m=args.radius_m, angle_deg=args.angle_deg)
     if args.markdown:
         print(markdown_table([run_row(d, gt, p) for d in args.runs]))

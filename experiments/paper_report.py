@@ -381,7 +381,7 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
     """Per run with an edge map on disk (its device folder's global_map.txt): the loop audit
     (experiments.loop_audit.run_row): what reached the edge, how it covers the run, loops."""
     from experiments.loop_audit import markdown_table, run_row
-    from sequences import load_sequence
+    from sequences import load_groundtruth
 
     done = [r for r in rows if r["status"] == "complete" and r.get("source_dir")
             and (Path(r["source_dir"]) / "global_map.txt").is_file()]
@@ -394,7 +394,7 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
         s = r["spec"]
         try:
             if s["sequence"] not in gts:
-                gts[s["sequence"]] = load_sequence(s["sequence"]).groundtruth
+                gts[s["sequence"]] = load_groundtruth(s["sequence"])
             a = run_row(r["source_dir"], gts[s["sequence"]])
         except (ValueError, OSError, KeyError):
             errors += 1

@@ -20,6 +20,7 @@ _EXPORTS: dict[str, str] = {
     "CATALOGUE": "sequences.catalogue",
     "CatalogueEntry": "sequences.catalogue",
     "get_entry": "sequences.catalogue",
+    "load_groundtruth": "sequences.loader",
     "load_sequence": "sequences.loader",
     "render_dir": "sequences.loader",
     "Trajectory": "sequences.trajectory",

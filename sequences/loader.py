@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from adaptslam.paths import DataNotFoundError, cache_root, shared_root
 from sequences.asl import RENDER_MANIFEST, Sequence, read_asl
 from sequences.catalogue import CATALOGUE, get_entry
+from sequences.trajectory import read_groundtruth_csv
 
 DEFAULT_SEED = 0
 
@@ -92,3 +94,19 @@ def available(name: str) -> list[str]:
         out += [f"render:{d.name}" for d in sorted(renders.glob(f"{entry.name}-*"))
                 if (d / RENDER_MANIFEST).is_file()]
     return out
+
+
+def load_groundtruth(name_or_path: str | Path) -> Any:
+    """The ground truth of a sequence without its images: a catalogue name reads the shared
+    ground-truth csv (a render's is the same trajectory), anything else load_sequence's.
+    DataNotFoundError / ValueError name what is missing."""
+    if str(name_or_path) in CATALOGUE or str(name_or_path).lower() in {
+            k.lower() for k in CATALOGUE}:
+        path = shared_root() / get_entry(str(name_or_path)).groundtruth
+        if not path.is_file():
+            raise DataNotFoundError(f"ground truth {path} not found (ADAPTSLAM_SHARED?)")
+        return read_groundtruth_csv(path)
+    gt = load_sequence(name_or_path).groundtruth
+    if gt is None:
+        raise ValueError(f"sequence {name_or_path}: no ground truth")
+    return gt

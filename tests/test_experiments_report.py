@@ -162,9 +162,9 @@ def test_edge_runs_get_a_per_run_audit_table(tmp_path: Path) -> None:
     import json
 
     from evaluation.ate import as_pose_arrays
-    from sequences import load_sequence
+    from sequences import load_groundtruth
 
-    gt = as_pose_arrays(load_sequence("V102").groundtruth)
+    gt = as_pose_arrays(load_groundtruth("V102"))     # the shared csv: no render needed
     dev = tmp_path / "run" / "device"
     dev.mkdir(parents=True)
 
