@@ -45,7 +45,7 @@ def load_sequence(name_or_path: str) -> Sequence:
     if _is_asl(p):
         return read_asl(p)
     renders = cache_root() / "renders"
-    if name_or_path in CATALOGUE or name_or_path.lower() in {k.lower() for k in CATALOGUE}:
+    if _is_catalogue_name(name_or_path):
         entry = get_entry(name_or_path)
         shared = shared_root()
         gt = shared / entry.groundtruth
@@ -96,12 +96,17 @@ def available(name: str) -> list[str]:
     return out
 
 
+def _is_catalogue_name(name: str | Path) -> bool:
+    """A catalogue name (any case), not a path."""
+    n = str(name)
+    return n in CATALOGUE or n.lower() in {k.lower() for k in CATALOGUE}
+
+
 def load_groundtruth(name_or_path: str | Path) -> Any:
     """The ground truth of a sequence without its images: a catalogue name reads the shared
     ground-truth csv (a render's is the same trajectory), anything else load_sequence's.
     DataNotFoundError / ValueError name what is missing."""
-    if str(name_or_path) in CATALOGUE or str(name_or_path).lower() in {
-            k.lower() for k in CATALOGUE}:
+    if _is_catalogue_name(name_or_path):
         path = shared_root() / get_entry(str(name_or_path)).groundtruth
         if not path.is_file():
             raise DataNotFoundError(f"ground truth {path} not found (ADAPTSLAM_SHARED?)")
