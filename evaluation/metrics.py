@@ -326,6 +326,17 @@ def counters(records: Iterable[Record]) -> dict[str, float]:
     return out
 
 
+def uplink_counters(summary: dict[str, Any]) -> dict[str, Any]:
+    """The device's uplink counters (keyframes, uploaded, sent_bytes, resent, acks, in_flight)
+    from a device summary.json: in-process runs nest them under edge_link.uploader, compose
+    runs write them flat in edge_link. {} when the run had no edge link."""
+    link = summary.get("edge_link")
+    if not isinstance(link, dict):
+        return {}
+    up = link.get("uploader", link)
+    return up if isinstance(up, dict) else {}
+
+
 def run_metrics(records: Sequence[Record], ate: dict[str, Any] | None = None
                 ) -> dict[str, tuple[float | None, str]]:
     """Every scalar metric of a run for the results store: {name: (value, unit)}."""

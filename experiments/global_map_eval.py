@@ -127,22 +127,14 @@ def global_map_from_store(store_path: Path, out_dir: Path, T_B_C: np.ndarray,
 def edge_loop_stats(telemetry: Path, device_id: str) -> dict[str, int] | None:
     """The edge's last `loop_<name>` counters for `device_id` in a telemetry.jsonl (written
     by edge.service at each keyframe), as {queries, retrieved, verified, accepted}; None when
-    the file or the counters are absent. Unreadable lines are skipped."""
+    the file or the counters are absent. Malformed lines are skipped (metrics.read_jsonl)."""
+    from evaluation.metrics import counters, read_jsonl
+
     if not telemetry.is_file():
         return None
-    out: dict[str, int] = {}
-    with telemetry.open(encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            if '"loop_' not in line:
-                continue
-            try:
-                r = json.loads(line)
-                pl = r["payload"]
-                if (r.get("role"), r.get("kind"), r.get("device_id")) == (
-                        "edge", "counter", device_id) and pl["name"].startswith("loop_"):
-                    out[pl["name"][5:]] = int(pl["value"])
-            except (ValueError, KeyError, TypeError, AttributeError):
-                continue
+    mine = [r for r in read_jsonl(telemetry) if r.device_id == device_id]
+    out = {k[len("edge.loop_"):]: int(v) for k, v in counters(mine).items()
+           if k.startswith("edge.loop_")}
     return out or None
 
 

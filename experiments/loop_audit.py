@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from evaluation.ate import PoseArrays, associate, quat_to_rot
+from evaluation.metrics import uplink_counters
 
 
 @dataclass(frozen=True)
@@ -134,8 +135,7 @@ def run_row(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
     d = Path(run_dir)
     out = audit_run(d, groundtruth, params)
     s = json.loads((d / "summary.json").read_text(encoding="utf-8"))
-    link = s.get("edge_link") or {}
-    link = link.get("uploader", link)           # in-process runs nest the uploader's counters
+    link = uplink_counters(s)
     gm = s.get("global_map") or {}
     trace = (s.get("link") or {}).get("up_trace")
     stack = d.parent / "stack.json"          # a compose run's stack record names its trace

@@ -25,6 +25,7 @@ from typing import Any
 import yaml
 
 from adaptslam.paths import PROJECT_ROOT, atomic_write_text, cache_root
+from evaluation.metrics import uplink_counters
 from experiments.snapshot import code_revision
 from experiments.sweeps import UNLIMITED_MBPS, RunSpec
 
@@ -318,8 +319,7 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
                     ("wall_s", "s"), ("dropped", "frames"), ("lost", "frames")):
         if isinstance(s.get(k), int | float):
             out[f"summary.{k}"] = (float(s[k]), unit)
-    link = s.get("edge_link") or {}
-    up = link.get("uploader", link)    # in-process runs nest the uploader; compose: flat
+    up = uplink_counters(s)
     if isinstance(up.get("keyframes"), int | float) and up["keyframes"]:
         out["summary.kf_uploaded_fraction"] = (float(up.get("uploaded", 0)) / up["keyframes"], "")
         out["summary.bytes_up"] = (float(up.get("sent_bytes", 0)), "B")

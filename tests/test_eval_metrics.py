@@ -17,6 +17,7 @@ from evaluation.metrics import (
     run_metrics,
     throughput_series,
     tracking_loss,
+    uplink_counters,
     uploaded_fraction,
     write_jsonl,
 )
@@ -120,3 +121,11 @@ def test_jsonl_round_trip_counts_bad_lines(tmp_path: Path) -> None:
     assert [(r.role, r.kind, r.payload) for r in back] == [(r.role, r.kind, r.payload)
                                                            for r in recs]
     assert bad.count == 3 and "t.jsonl:3" in bad.samples[0]
+
+
+def test_uplink_counters_reads_nested_and_flat_summaries() -> None:
+    counts = {"keyframes": 10, "uploaded": 4, "sent_bytes": 1200}
+    assert uplink_counters({"edge_link": {"uploader": counts, "edge": {}}}) == counts  # in-process
+    assert uplink_counters({"edge_link": counts}) == counts                             # compose
+    assert uplink_counters({}) == {} and uplink_counters({"edge_link": None}) == {}
+    assert uplink_counters({"edge_link": {"uploader": "bad"}}) == {}

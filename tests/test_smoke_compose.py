@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from evaluation.metrics import uplink_counters
+
 pytestmark = [pytest.mark.docker, pytest.mark.slow]
 PROJECT = Path(__file__).resolve().parent.parent
 SMOKE_ENV = {"LINK_SCALE": "0.1", "TIME_SCALE": "0.1", "RUN_TIMEOUT_S": "900"}
@@ -69,8 +71,7 @@ def check_run_outputs(run_dir: Path) -> dict:
     ate = metrics["ate_rmse"]["value"]
     assert ate is not None and math.isfinite(ate) and ate <= 0.1, f"ATE {ate}"
     summary = json.loads((run_dir / "device" / "summary.json").read_text())
-    link = summary["edge_link"]
-    link = link.get("uploader", link)      # in-process runs nest the uploader's counters
+    link = uplink_counters(summary)
     assert link["uploaded"] > 0, link
     assert link["in_flight"] == 0 and link["acks"] >= link["uploaded"], link
     return summary
