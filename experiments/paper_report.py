@@ -117,9 +117,9 @@ def claim_metric(claim: cl.Claim, rows: list[dict[str, Any]]) -> str:
 def sweep_metric(sweep: Sweep, rows: list[dict[str, Any]]) -> tuple[str, bool]:
     """(metric of the section's table, True when it is the device-ATE fallback of a sweep that
     reports the global map)."""
-    if sweep.name == "table1":
+    if sweep.figure == "table1":
         return cl.LATENCY_METRIC, False
-    if sweep.name in GLOBAL_MAP_SWEEPS:
+    if sweep.figure in GLOBAL_MAP_SWEEPS:
         ok = _has(rows, cl.GLOBAL_MAP_METRIC)
         return (cl.GLOBAL_MAP_METRIC, False) if ok else (cl.DEVICE_ATE_METRIC, True)
     return cl.DEVICE_ATE_METRIC, False
@@ -214,7 +214,7 @@ def _lm_errors(rows: list[dict[str, Any]]) -> str:
 
 def _panel(sweep: Sweep, spec: dict[str, Any]) -> str:
     c = spec.get("constraint") or {}
-    if sweep.name == "fig3":
+    if sweep.figure == "fig3":
         return f"l_loc={spec.get('l_loc') or 'any'}"
     if c.get("kind") in ("bandwidth", "trace"):
         return str(c.get("value") or c.get("trace")).replace(".0", "") + (
@@ -227,8 +227,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     from evaluation import plots
 
     metric, fallback = sweep_metric(sweep, rows)
-    unit = "ms" if sweep.name == "table1" else "m"
-    gmap = sweep.name in GLOBAL_MAP_SWEEPS
+    unit = "ms" if sweep.figure == "table1" else "m"
+    gmap = sweep.figure in GLOBAL_MAP_SWEEPS
     max_frames, edge, rev = variant
     label = ("full sequences" if max_frames is None else f"first {max_frames} frames") + (
         ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}")
@@ -301,7 +301,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             by_constraint.setdefault(s["policy"], {})[cons] = ok
             if cons not in cons_order:
                 cons_order.append(cons)
-    if sweep.name == "table1":
+    if sweep.figure == "table1":
         L += ["", "Split per keyframe (mean over runs of the per-run mean, ms): policy — "
               "selection / local BA: " + ", ".join(
                   f"{p} {_mean_of(rs_, 'summary.local_map_selection_ms', 2)} / "
@@ -309,7 +309,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                   for p, rs_ in _by_policy(rows).items()) + "."]
         L += ["", "Paper, Table I (ms): " + ", ".join(
             f"{p} {m:.1f}±{s:.1f}" for p, (m, s) in cl.TABLE1_PAPER_MS.items()) + "."]
-    if sweep.name == "fig3" and "l_loc=any" in panels:   # orbslam3: the same in every panel
+    if sweep.figure == "fig3" and "l_loc=any" in panels:   # orbslam3: the same in every panel
         ref = panels.pop("l_loc=any")
         for g in panels.values():
             g.update(ref)
@@ -318,7 +318,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     tag = ("" if max_frames is None else f"_mf{max_frames}") + f"_{rev[:7]}"
     for panel, groups in sorted(panels.items()):
         name = f"{sweep.name}{tag}_{panel}.png".replace("/", "_").replace(" ", "")
-        if sweep.name == "table1":
+        if sweep.figure == "table1":
             rowsd = {p: (float(np.mean(v)), float(np.std(v))) for p, v in groups.items()}
             plots.plot_latency_by_policy(out_dir / img_rel / name, rowsd,
                                          f"{sweep.name} {panel}: local map latency")
@@ -326,12 +326,12 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             plots.plot_ate_by_policy(out_dir / img_rel / name, groups,
                                      f"{sweep.name} {panel}: RMS {what or 'ATE'} over trials")
         files.append(f"{img_rel}/{name}")
-    if sweep.name in ("fig5", "fig6") and len(cons_order) > 1:
-        name = f"{sweep.name}{tag}_ate_vs_{'trace' if sweep.name == 'fig6' else 'bandwidth'}.png"
+    if sweep.figure in ("fig5", "fig6") and len(cons_order) > 1:
+        name = f"{sweep.name}{tag}_ate_vs_{'trace' if sweep.figure == 'fig6' else 'bandwidth'}.png"
         plots.plot_ate_vs_constraint(
             out_dir / img_rel / name, by_constraint, cons_order,
             f"{sweep.name}: RMS {what or 'ATE'} (mean line, trials as dots)",
-            "4G trace" if sweep.name == "fig6" else "link capacity (SLAM share "
+            "4G trace" if sweep.figure == "fig6" else "link capacity (SLAM share "
             f"{sweep.share:g})")
         files.insert(0, f"{img_rel}/{name}")
     if files:
@@ -340,7 +340,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
           "|---|---|---|---|---|---|---|"]
     results = []
-    for c in (c for c in cl.CLAIMS if c.sweep == sweep.name):
+    for c in (c for c in cl.CLAIMS if c.sweep == sweep.figure):
         cm = claim_metric(c, rows)
         est = cl.estimate(c.kind, claim_pairs(c, rows, cm))
         v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
@@ -449,7 +449,7 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
             all_claims += [{"sweep": name, "claim": c.text, "paper": c.paper,
                             "verdict": "insufficient data", "ours": None, "ci": None,
                             "cells": 0, "min_trials": 0, "max_frames": None}
-                           for c in cl.CLAIMS if c.sweep == name]
+                           for c in cl.CLAIMS if c.sweep == sweep.figure]
             continue
         for variant in sorted(variants, key=lambda v: (v[0] is not None, v[0] or 0, str(v[1]),
                                                        v[2])):

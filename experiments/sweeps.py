@@ -198,6 +198,12 @@ class Sweep:
     overrides: tuple[str, ...] = ()  # extra config overrides of every run (ablations)
     notes: str = ""
 
+    @property
+    def figure(self) -> str:
+        """The paper's figure/table this sweep reproduces, or ablates ("fig6-paced" → "fig6"):
+        an ablation is judged on that figure's claims and laid out like it."""
+        return self.name.split("-", 1)[0]
+
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
                policies: tuple[str, ...] | None = None, max_frames: int | None = None,
                edge: str | None = None, constraints: tuple[str, ...] | None = None

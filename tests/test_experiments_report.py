@@ -193,3 +193,22 @@ def test_edge_runs_get_a_per_run_audit_table(tmp_path: Path) -> None:
     assert "| foot1 | orbbuf (orbbuf) | 0.200 | 0.050 | 3 | 200 | 20 (10 %) | 0 | 0–" in row
     far = float(row.split("|")[11].strip().rstrip(" %"))
     assert 40 <= far <= 50, row                  # the second half is far from the edge map
+
+
+def test_an_ablation_is_judged_on_its_figures_claims(tmp_path: Path) -> None:
+    """fig6-paced ablates fig6: its section carries fig6's three claims, judged on its own
+    runs (AdaptSLAM 0.05 m vs 0.1 m for every baseline → 50 % in every claim), and the
+    ATE-vs-trace plot; the figure's own section stays 'not run'."""
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        for s in get_sweep("fig6-paced").expand(trials=2):
+            rid = st.add_run({**store_meta(s, "fig6-paced"), "status": "complete",
+                              "code_rev": "a1b2c3d"})
+            v = 0.05 if s.policy == "adaptslam" else 0.1
+            st.add_metrics(rid, {"ate_rmse": (v * (1 + 0.01 * s.seed), "m")})
+    res = write_paper_report(db, tmp_path / "p", sweeps=["fig6", "fig6-paced"])
+    mine = [c for c in res["claims"] if c["sweep"] == "fig6-paced"]
+    assert len(mine) == 3 and all(abs(c["ours"] - 0.5) < 0.01 for c in mine), mine
+    assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig6")
+    md = Path(res["report"]).read_text()
+    assert "fig6-paced_a1b2c3d_ate_vs_trace.png" in md
