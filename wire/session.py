@@ -4,6 +4,13 @@ Every session: peer mode, explicit listen/connect endpoints, multicast scouting 
 off, shared-memory transport off (so bytes only ever take the shaped network path). Bulk
 publishers (keyframes, maps, acks): CongestionControl.BLOCK + RELIABLE, never express.
 Telemetry publishers: CongestionControl.DROP + express.
+
+Batch size: a Zenoh peer reads whole batches, and a transport that delivers no complete batch
+within the lease (10 s) is closed as dead, the message in transfer lost. With Zenoh's default
+64 KB batches a 39 KB keyframe crossing a link slower than ~4 kB/s never arrives (Fig. 6's
+foot traces at share 0.003 and 0.25x give ~2.8 kB/s: 4 of 18 keyframe messages reached the
+edge, the rest died with the closed transport and were resent). BATCH_BYTES keeps a batch
+within the lease down to MIN_LINK_BYTES_PER_S.
 """
 
 from __future__ import annotations
@@ -15,12 +22,18 @@ import msgpack
 
 from wire import keys
 
+LEASE_S = 10.0                  # Zenoh's default transport lease (kept: dead-peer detection)
+MIN_LINK_BYTES_PER_S = 1000.0    # slowest link a batch must cross within half the lease
+BATCH_BYTES = 4096               # ≤ MIN_LINK_BYTES_PER_S × LEASE_S / 2
+
 
 def session_config(listen: list[str], connect: list[str]) -> Any:
     """A zenoh.Config with the testbed's fixed settings and the given endpoints."""
     import zenoh
 
     c = zenoh.Config()
+    c.insert_json5("transport/link/tx/lease", str(int(LEASE_S * 1000)))
+    c.insert_json5("transport/link/tx/batch_size", str(BATCH_BYTES))
     c.insert_json5("mode", '"peer"')
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
