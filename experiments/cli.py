@@ -50,9 +50,11 @@ def register(subparsers: Any) -> None:
                     "so edits made to the work tree meanwhile do not change the code mid-sweep; "
                     "every run records the revision")
     ps.add_argument("--snapshot-at", default=None, metavar="REV",
-                    help="run from the existing snapshot of revision REV (a prefix of its "
-                    "<results>/snapshots/ folder name): more trials of a sweep at the code "
-                    "its first runs used, so the report pools them (sections are per revision)")
+                    help="run from the snapshot of revision REV (a prefix of its <results>/"
+                    "snapshots/ folder name, else of a commit, exported now): more trials of a "
+                    "sweep at the code its first runs used, so the report pools them (sections "
+                    "are per revision; `adaptslam results import docs/results/*.jsonl` brings "
+                    "the committed trials into the store first)")
     ps.set_defaults(func=_sweep)
 
     pr = subparsers.add_parser(
@@ -114,7 +116,7 @@ def _sweep(args: argparse.Namespace) -> int:
         import sys
 
         if args.snapshot_at:
-            snap, rev = snapshot.find_snapshot(results_root() / "snapshots", args.snapshot_at)
+            snap, rev = snapshot.snapshot_at(results_root() / "snapshots", args.snapshot_at)
         else:
             snap, rev = snapshot.export_snapshot(results_root() / "snapshots")
         argv = [a for i, a in enumerate(sys.argv[1:]) if a != "--snapshot"
@@ -129,6 +131,11 @@ def _sweep(args: argparse.Namespace) -> int:
         os.chdir(snap)
         os.execve(sys.executable, [sys.executable, "-m", "adaptslam.cli", *argv],
                   snapshot.snapshot_env(rev))
+    if (args.snapshot or args.snapshot_at) and args.dry_run:    # plan as the snapshot would
+        import os
+
+        rev = snapshot.resolve_commit(args.snapshot_at or "HEAD") or args.snapshot_at
+        os.environ[snapshot.CODE_REV_ENV] = rev
     if args.name == "list":
         for s in SWEEPS.values():
             print(f"{s.name:7s} {len(s.expand()):5d} runs (N={s.trials})  {s.title}")

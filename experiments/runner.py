@@ -26,7 +26,7 @@ import yaml
 
 from adaptslam.paths import PROJECT_ROOT, atomic_write_text, cache_root
 from evaluation.metrics import uplink_counters
-from experiments.snapshot import code_revision
+from experiments.snapshot import CODE_REV_ENV, code_revision
 from experiments.sweeps import UNLIMITED_MBPS, RunSpec
 
 DEFAULT_TIMEOUT_S = 3600.0
@@ -117,10 +117,19 @@ def spec_config(spec: RunSpec) -> dict[str, Any]:
     return config_from_dict({}, spec_overrides(spec)).to_dict()
 
 
+def run_id(spec: RunSpec) -> str:
+    """Store row and run folder of `spec` at the code now running: its key, and from a
+    snapshot (ADAPTSLAM_CODE_REV set) `<key>-<rev12>`, so one store holds several revisions'
+    trials side by side (imported archives too) and a sweep resumes only its own revision's."""
+    rev = os.environ.get(CODE_REV_ENV)
+    return f"{spec.key}-{rev[:12]}" if rev else spec.key
+
+
 def store_meta(spec: RunSpec, sweep: str | None = None) -> dict[str, Any]:
     """Results-store run row fields for `spec` (columns + extra_json keys)."""
     rev = code_revision()
-    return {"run_id": spec.key, "sequence": spec.sequence, "policy": spec.policy,
+    return {"run_id": run_id(spec), "key": spec.key, "sequence": spec.sequence,
+            "policy": spec.policy,
             "mode": spec.mode, "trace": spec.trace_name, "seed": spec.seed,
             "spec": spec.spec_dict(), "cell_key": spec.cell_key, "sweep": sweep or spec.sweep,
             "git_rev": rev, "code_rev": rev}
@@ -137,11 +146,11 @@ def plan(specs: Sequence[RunSpec], store: Any, max_runs: int | None = None
          ) -> tuple[list[RunSpec], list[RunSpec]]:
     """(to run, already complete). `max_runs` caps the runs to do (after skipping)."""
     done = set()
-    keys = [s.key for s in specs]
+    keys = [run_id(s) for s in specs]
     for i in range(0, len(keys), 500):          # SQLite variable limit
         done |= completed_keys(store, keys[i:i + 500])
-    todo = [s for s in specs if s.key not in done]
-    skip = [s for s in specs if s.key in done]
+    todo = [s for s in specs if run_id(s) not in done]
+    skip = [s for s in specs if run_id(s) in done]
     if max_runs is not None:
         todo = todo[:max(0, max_runs)]
     return todo, skip
@@ -173,11 +182,11 @@ def compose_available() -> str | None:
 def compose_command(spec: RunSpec, out_dir: Path, timeout_s: float = DEFAULT_TIMEOUT_S
                     ) -> tuple[list[str], dict[str, str]]:
     """`scripts/run-trace.sh TRACE SEQUENCE POLICY MODE` (as `make run-trace` calls it) with
-    RUN_ID = the run key, LINK_SCALE = share, TIME_SCALE, RUN_TIMEOUT_S, SEED and DEVICE_SETS
+    RUN_ID = run_id(spec), LINK_SCALE = share, TIME_SCALE, RUN_TIMEOUT_S, SEED and DEVICE_SETS
     (the spec's config overrides, one per line) in its environment (also OUT_DIR MAX_FRAMES
-    for scripts that read them). Output: <results>/<key>/."""
+    for scripts that read them). Output: <results>/<run id>/."""
     env = dict(os.environ, TRACE=str(spec.constraint.trace), SEQUENCE=spec.sequence,
-               POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=spec.key,
+               POLICY=spec.policy, MODE=spec.mode, SEED=str(spec.seed), RUN_ID=run_id(spec),
                OUT_DIR=str(out_dir), SHARE=str(spec.share), LINK_SCALE=str(spec.share),
                TIME_SCALE=str(spec.time_scale), RUN_TIMEOUT_S=str(int(timeout_s)))
     if spec.max_frames is not None:
@@ -196,8 +205,8 @@ def compose_output(spec: RunSpec, run_dir: Path) -> Path | None:
     """The device out dir a compose run left: $OUT_DIR, else <results>/<run id>[/device]."""
     from adaptslam.paths import results_root
 
-    for d in (run_dir / "device", results_root() / spec.key / "device",
-              results_root() / spec.key):
+    for d in (run_dir / "device", results_root() / run_id(spec) / "device",
+              results_root() / run_id(spec)):
         if (d / "trajectory.txt").is_file() or (d / "summary.json").is_file():
             return d
     return None
@@ -262,7 +271,7 @@ def record_failure(db: Path, spec: RunSpec, error: str, run_dir: Path | None,
 def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
                  device_dir: Path | None = None, config: dict[str, Any] | None = None,
                  cpu_s: float | None = None) -> tuple[str, float | None, str | None]:
-    """Evaluate the device out dir into the store under spec.key. Returns (status, ATE, error):
+    """Evaluate the device out dir into the store under run_id(spec). Returns (status, ATE, error):
     a run is complete only with a finite RMS ATE."""
     from evaluation.report import write_run_report
     from evaluation.store import ResultsStore
@@ -272,7 +281,8 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
     if spec.edge != "none":      # zenoh/compose: the edge's map from its store (Fig. 4)
         ensure_global_map(src, spec.sequence, spec.mode, (run_dir, src.parent))
     with _EVAL_LOCK:
-        res = write_run_report(device_dir or run_dir, out_dir=run_dir, db=db, run_id=spec.key,
+        rid = run_id(spec)
+        res = write_run_report(device_dir or run_dir, out_dir=run_dir, db=db, run_id=rid,
                                rrd=False)
         ate = res["metrics"].get("ate_rmse", (None, ""))[0]
         ok = ate is not None and res["status"] == "complete"
@@ -280,7 +290,7 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
                                or f"device status {res['status']}")
         # write_run_report stores only its own columns: re-add the row with the spec fields
         with ResultsStore(db) as st:
-            row, mets = st.get_run(spec.key), st.metrics(spec.key)
+            row, mets = st.get_run(rid), st.metrics(rid)
             mets.update(summary_metrics(device_dir or run_dir))
             mets["run_wall_s"] = (seconds, "s")
             mets["run_cpu_s"] = (cpu_s, "s")
@@ -291,7 +301,7 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
             if err:
                 meta["error"] = err
             st.add_run(meta)
-            st.add_metrics(spec.key, mets)
+            st.add_metrics(rid, mets)
     return ("complete", float(ate), None) if ok else ("incomplete", None, err)
 
 
@@ -336,7 +346,7 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
 def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOutcome:
     """Run one spec end to end: config → subprocess → evaluation → store row."""
     t0 = time.monotonic()
-    run_dir = runs_root / spec.key
+    run_dir = runs_root / run_id(spec)
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
@@ -366,7 +376,7 @@ def execute(spec: RunSpec, db: Path, runs_root: Path, timeout_s: float) -> RunOu
             found = compose_output(spec, run_dir)
             if found is None:
                 err = (f"{RUN_TRACE_SCRIPT.name} exited 0 but left no trajectory.txt/"
-                       f"summary.json in {device_dir} or <results>/{spec.key}")
+                       f"summary.json in {device_dir} or <results>/{run_id(spec)}")
                 record_failure(db, spec, err, run_dir, secs, cfg)
                 return RunOutcome(spec, "incomplete", secs, err, None, run_dir)
             device_dir = found

@@ -26,16 +26,26 @@ def code_revision() -> str | None:
 
 
 
-def export_snapshot(dest_root: Path) -> tuple[Path, str]:
-    """Export the committed HEAD (`git archive`, no uncommitted edits) to dest_root/<rev12>/
-    (atomic: temp dir + rename; reused if present). Sweeps run from such a snapshot so that
-    concurrent edits to the work tree never mix into a cell. Returns (folder, full rev)."""
+def resolve_commit(rev: str) -> str | None:
+    """The full hash of commit `rev` (a hash prefix, HEAD, a tag) in the project's git, or
+    None when git does not know it."""
+    p = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"],
+                       cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=10)
+    return p.stdout.strip() if p.returncode == 0 and p.stdout.strip() else None
+
+
+def export_snapshot(dest_root: Path, commit: str = "HEAD") -> tuple[Path, str]:
+    """Export a committed revision (default HEAD; `git archive`, no uncommitted edits) to
+    dest_root/<rev12>/ (atomic: temp dir + rename; reused if present). Sweeps run from such a
+    snapshot so that concurrent edits to the work tree never mix into a cell, and a later
+    session can add trials at the revision of the first ones. Returns (folder, full rev)."""
     import io
     import tarfile
     import tempfile
 
-    rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
-                         text=True, check=True, timeout=10).stdout.strip()
+    rev = resolve_commit(commit)
+    if rev is None:
+        raise ValueError(f"revision {commit!r} is not a commit of {PROJECT_ROOT}")
     dest = dest_root / rev[:12]
     if (dest / "adaptslam" / "cli.py").is_file():
         return dest, rev
@@ -65,10 +75,20 @@ def find_snapshot(dest_root: Path, rev_prefix: str) -> tuple[Path, str]:
     if len(hits) != 1:
         raise ValueError(f"--snapshot-at {rev_prefix!r}: {len(hits)} snapshots match in "
                          f"{dest_root} (have: {', '.join(have) or 'none'})")
-    full = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{hits[0]}^{{commit}}"],
-                          cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=10)
     # the runs record the full revision, as an --snapshot sweep does (report sections key on it)
-    return dest_root / hits[0], full.stdout.strip() if full.returncode == 0 else hits[0]
+    return dest_root / hits[0], resolve_commit(hits[0]) or hits[0]
+
+
+def snapshot_at(dest_root: Path, rev_prefix: str) -> tuple[Path, str]:
+    """The snapshot of revision `rev_prefix`: an exported one (find_snapshot), else, on a new
+    machine, exported now from the project's git when it knows that commit."""
+    try:
+        return find_snapshot(dest_root, rev_prefix)
+    except ValueError as e:
+        full = resolve_commit(rev_prefix) if len(rev_prefix) >= 7 else None
+        if full is None or not str(e).startswith(f"--snapshot-at {rev_prefix!r}: 0 "):
+            raise ValueError(f"{e}; and git knows no commit {rev_prefix!r}") from None
+        return export_snapshot(dest_root, full)
 
 
 def snapshot_env(rev: str) -> dict[str, str]:
