@@ -206,10 +206,11 @@ class Sweep:
 
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
                policies: tuple[str, ...] | None = None, max_frames: int | None = None,
-               edge: str | None = None, constraints: tuple[str, ...] | None = None
-               ) -> list[RunSpec]:
+               edge: str | None = None, constraints: tuple[str, ...] | None = None,
+               modes: tuple[str, ...] | None = None) -> list[RunSpec]:
         """All run specs, ordered trial-major (every cell gets trial 0 before any trial 1), so
-        a partial sweep covers all cells with few trials first. Duplicate keys removed."""
+        a partial sweep covers all cells with few trials first. Duplicate keys removed.
+        `modes` restricts the SLAM modes by short name (V, VI) or mode name."""
         n = self.trials if trials is None else trials
         if n < 1:
             raise ValueError(f"sweep {self.name}: trials must be ≥ 1, got {n}")
@@ -227,7 +228,14 @@ class Sweep:
             if len(cons) != len(set(constraints)):
                 raise ValueError(f"sweep {self.name}: constraints {list(constraints)} not all "
                                  f"in {[c.short for c in self.constraints]}")
-        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge, cons)]
+        mss = self.modes
+        if modes:
+            mss = tuple(m for m in self.modes if m.short in modes or m.mode in modes)
+            known = {n for m in self.modes for n in (m.short, m.mode)}
+            if not mss or set(modes) - known:
+                raise ValueError(f"sweep {self.name}: modes {list(modes)} not in "
+                                 f"{[m.short for m in self.modes]}")
+        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge, cons, mss)]
         out: list[RunSpec] = []
         seen: set[str] = set()
         for trial in range(n):
@@ -239,10 +247,11 @@ class Sweep:
         return out
 
     def _cells(self, seqs: tuple[str, ...], pols: tuple[str, ...], max_frames: int | None,
-               edge: str, cons: tuple[Constraint, ...]) -> list[RunSpec]:
+               edge: str, cons: tuple[Constraint, ...], modes: tuple[ModeSpec, ...]
+               ) -> list[RunSpec]:
         cells = []
         for seq in seqs:
-            for ms in self.modes:
+            for ms in modes:
                 for l_loc in self.l_locs or (ms.l_loc,):
                     for con in cons:
                         for pol in pols:

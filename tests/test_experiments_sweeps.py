@@ -241,3 +241,14 @@ def test_uploaded_fraction_of_flat_and_nested_link_summaries(tmp_path: Path) -> 
         (d / "summary.json").write_text(json.dumps({"edge_link": link}))
         m = runner.summary_metrics(d)
         assert m["summary.kf_uploaded_fraction"] == (0.25, "") and m["summary.bytes_up"][0] == 8e5
+
+
+def test_mode_filter() -> None:
+    fig2 = get_sweep("fig2")
+    v = fig2.expand(trials=1, modes=("V",))
+    assert v and {s.mode for s in v} == {"stereo"}
+    assert len(v) == len(fig2.expand(trials=1)) // 2
+    assert {s.key for s in v} <= {s.key for s in fig2.expand(trials=1)}
+    assert fig2.expand(trials=1, modes=("stereo-inertial",))[0].l_loc == 25
+    with pytest.raises(ValueError, match="modes"):
+        fig2.expand(trials=1, modes=("V", "X"))
