@@ -1,4 +1,5 @@
-"""`adaptslam report` and `adaptslam evaluate` (heavy imports stay inside the handlers)."""
+"""`adaptslam report`, `adaptslam evaluate` and `adaptslam results` (heavy imports stay inside
+the handlers)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `report` and `evaluate` commands."""
+    """Add the `report`, `evaluate` and `results` commands."""
     pr = subparsers.add_parser(
         "report", help="tables, Markdown + PNG plots and run.rrd from stored runs or a run dir",
         description=(
@@ -71,6 +72,27 @@ def register(subparsers: Any) -> None:
     live.add_argument("--rerun-connect", default=None, metavar="URL",
                       help="also stream live to a viewer, e.g. rerun+http://host:9876/proxy")
     pe.set_defaults(func=_evaluate)
+
+    pa = subparsers.add_parser(
+        "results", help="carry sweep results across machines: export/import docs/results/*.jsonl",
+        description=(
+            "The results store (<results>/results.sqlite) stays on one machine. `export` merges "
+            "its complete sweep runs into one JSON-lines archive per sweep (default "
+            "docs/results/<sweep>.jsonl, meant to be committed); `import` adds archived runs to "
+            "the store, so `adaptslam sweep NAME --trials N --snapshot-at REV` on a new machine "
+            "runs only the trials still missing at revision REV, and `adaptslam paper-report` "
+            "pools them. Importing never overwrites a run the store already holds."),
+    )
+    pa.add_argument("action", choices=("export", "import"))
+    pa.add_argument("files", nargs="*", type=Path,
+                    help="import: archive files (default docs/results/*.jsonl)")
+    pa.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <results>/{DB_NAME})")
+    pa.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
+                    help="export: only these sweeps (default every sweep in the store)")
+    pa.add_argument("--out", type=Path, default=None,
+                    help="export: archive folder (default docs/results)")
+    pa.set_defaults(func=_results)
 
 
 def _default_db(db: Path | None, root: Path) -> Path:
@@ -164,3 +186,41 @@ def _evaluate(args: argparse.Namespace) -> int:
                      r["out_dir"])
     logging.info("received %d messages, %d malformed", col.received, col.malformed.count)
     return 0 if len(done) >= (args.expect_devices if args.until_run_end else 0) else 1
+
+
+def _results(args: argparse.Namespace) -> int:
+    from collections import defaultdict
+
+    from adaptslam.paths import PROJECT_ROOT, results_root
+    from evaluation.archive import export_runs, import_runs
+    from evaluation.store import ResultsStore
+
+    db = _default_db(args.db, results_root())
+    folder = args.out or PROJECT_ROOT / "docs" / "results"
+    with ResultsStore(db) as st:
+        if args.action == "import":
+            files = args.files or sorted(folder.glob("*.jsonl"))
+            if not files:
+                raise ValueError(f"results import: no archive files (looked in {folder})")
+            for f in files:
+                c = import_runs(st, f)
+                print(f"{f}: {c.added} runs added, {c.unchanged} already stored"
+                      + (f", {c.conflicts} differ from the stored run (kept the store's)"
+                         if c.conflicts else ""))
+            print(f"store: {db}")
+            return 0
+        if args.files:
+            raise ValueError("results export writes <out>/<sweep>.jsonl; give --out, not files")
+        by_sweep: dict[str, list[str]] = defaultdict(list)
+        for r in st.runs(status="complete"):
+            sweep = r["extra"].get("sweep")
+            if sweep and (args.sweeps is None or sweep in args.sweeps):
+                by_sweep[str(sweep)].append(r["run_id"])
+        if not by_sweep:
+            raise ValueError(f"results export: no complete sweep runs in {db}"
+                             + (f" for {', '.join(args.sweeps)}" if args.sweeps else ""))
+        for sweep, ids in sorted(by_sweep.items()):
+            path = folder / f"{sweep}.jsonl"
+            c = export_runs(st, path, ids)
+            print(f"{path}: {c.added} runs added, {c.replaced} updated, {c.unchanged} unchanged")
+    return 0
