@@ -157,9 +157,13 @@ def _sweep(args: argparse.Namespace) -> int:
                          tuple(args.modes) if args.modes else None)
     db = _db(args.db)
     if args.dry_run:
+        from experiments.eta import estimate
+
         with ResultsStore(db) as st:
             todo, skip = runner.plan(specs, st, args.max_runs)
+            eta = estimate(todo, st, args.jobs)
         print(f"sweep {sweep.name}: {len(specs)} runs, {len(skip)} complete, {len(todo)} to run")
+        print("  time: " + eta.describe(args.jobs))
         for s in todo:
             print(f"  {s.key}  {s.describe()}")
         return 0

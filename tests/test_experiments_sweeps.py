@@ -252,3 +252,23 @@ def test_mode_filter() -> None:
     assert fig2.expand(trials=1, modes=("stereo-inertial",))[0].l_loc == 25
     with pytest.raises(ValueError, match="modes"):
         fig2.expand(trials=1, modes=("V", "X"))
+
+
+def test_time_estimate_from_stored_runs_of_the_same_kind(tmp_path: Path) -> None:
+    """The dry run's ETA: mean stored wall time per (sequence, edge, time scale, frame cap)
+    divided by --jobs; kinds never run are counted apart, not guessed."""
+    from evaluation.store import ResultsStore
+    from experiments.eta import estimate
+    from experiments.runner import store_meta
+
+    specs = get_sweep("fig3").expand(trials=2)
+    with ResultsStore(tmp_path / "r.sqlite") as st:
+        assert estimate(specs, st, 2).estimated == 0
+        for s, wall in zip(specs[:2], (80.0, 100.0), strict=True):
+            st.add_run({**store_meta(s), "status": "complete"})
+            st.add_metrics(store_meta(s)["run_id"], {"run_wall_s": (wall, "s")})
+        e = estimate(specs[2:], st, 2)
+        assert (e.estimated, e.unknown, e.samples) == (len(specs) - 2, 0, 2)
+        assert e.seconds == pytest.approx(90.0 * (len(specs) - 2) / 2)
+        other = get_sweep("fig2").expand(trials=1, sequences=("V101",))
+        assert estimate(other, st, 1).unknown == len(other)
