@@ -127,6 +127,7 @@ def export_runs(store: ResultsStore, path: Path, run_ids: Iterable[str]) -> Merg
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.writelines(_canon(r) + "\n" for r in lines)
+    os.chmod(tmp, 0o644)                 # a file to commit, not mkstemp's private 0600
     os.replace(tmp, path)
     return count
 
