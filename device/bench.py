@@ -168,7 +168,7 @@ def replay(stream: list[KfSnapshot], policies: list[str], cfg: Config, cam: Any,
         mappers[name] = LocalMapper(maps[name], cam, rect.T_B_C0rect,
                                     get_policy(name, cfg.selection), graph, l_loc, l_f, False,
                                     1.2, cfg.run.ba_iterations)
-        rec[name] = {"sel": [], "ba": [], "loc": [], "fix": [], "err": []}
+        rec[name] = {"sel": [], "ba": [], "loc": [], "fix": [], "err": [], "sets": {}}
     for snap in stream:
         for name in policies:
             mp, r = maps[name], rec[name]
@@ -187,6 +187,7 @@ def replay(stream: list[KfSnapshot], policies: list[str], cfg: Config, cam: Any,
             r["ba"].append(st.ba_ms)
             r["loc"].append(len(st.local))
             r["fix"].append(len(st.fixed))
+            r["sets"][kf.id] = frozenset(st.local)
     out: dict[str, dict[str, Any]] = {}
     for name, r in rec.items():
         tot = [a + b for a, b in zip(r["sel"], r["ba"], strict=True)]
@@ -194,8 +195,21 @@ def replay(stream: list[KfSnapshot], policies: list[str], cfg: Config, cam: Any,
                      "total_ms": percentiles(tot),
                      "mean_local": float(np.mean(r["loc"])) if r["loc"] else 0.0,
                      "mean_fixed": float(np.mean(r["fix"])) if r["fix"] else 0.0,
-                     "errors": r["err"][:5], "n_errors": len(r["err"])}
+                     "errors": r["err"][:5], "n_errors": len(r["err"]),
+                     "kloc_jaccard_vs_adaptslam": _mean_jaccard(r["sets"],
+                                                                rec.get("adaptslam", {}))}
     return out
+
+
+def _mean_jaccard(sets: dict[int, frozenset], ref: dict[str, Any]) -> float | None:
+    """Mean |A ∩ B| / |A ∪ B| of a policy's K_loc and the reference policy's, keyframe by
+    keyframe (same recorded stream, so the same keyframe ids and covisibility): how far the
+    policies' local maps actually differ."""
+    other = ref.get("sets", {})
+    common = [k for k in sets if k in other and (sets[k] or other[k])]
+    if not common:
+        return None
+    return float(np.mean([len(sets[k] & other[k]) / len(sets[k] | other[k]) for k in common]))
 
 
 def pose_only_cost(repeats: int = 20) -> dict[str, float]:
@@ -304,11 +318,13 @@ def _print(out: dict[str, Any]) -> None:
     s = out["stream"]
     print(f"keyframe stream: {s['source']}, {s['frames']} frames, {s['keyframes']} keyframes")
     print(f"{'policy':<12} {'selection ms':>16} {'local BA ms':>16} {'total ms':>16}"
-          "  |K_loc| |K_f|")
+          "  |K_loc| |K_f|  J(K_loc, AdaptSLAM's)")
     for name, r in out["local_map"].items():
         def ms(d: dict) -> str:
             return f"{d.get('mean', float('nan')):7.1f} ± {d.get('std', float('nan')):5.1f}"
         print(f"{name:<12} {ms(r['selection_ms']):>16} {ms(r['ba_ms']):>16} "
-              f"{ms(r['total_ms']):>16}  {r['mean_local']:5.1f} {r['mean_fixed']:5.1f}")
+              f"{ms(r['total_ms']):>16}  {r['mean_local']:5.1f} {r['mean_fixed']:5.1f}  "
+              + (f"{r['kloc_jaccard_vs_adaptslam']:.2f}"
+                 if r.get("kloc_jaccard_vs_adaptslam") is not None else "–"))
     print(f"AdaptSLAM / DropOldest = {out['ratio_adaptslam_over_drop_oldest']}")
     print(f"ORB-SLAM3 / AdaptSLAM  = {out['ratio_orbslam3_over_adaptslam']}")
