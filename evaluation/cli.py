@@ -91,7 +91,8 @@ def register(subparsers: Any) -> None:
     pa.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
                     help="export: only these sweeps (default every sweep in the store)")
     pa.add_argument("--out", type=Path, default=None,
-                    help="export: archive folder (default docs/results)")
+                    help="archive folder: export writes <OUT>/<sweep>.jsonl, import reads "
+                    "<OUT>/*.jsonl when no files are given (default docs/results)")
     pa.set_defaults(func=_results)
 
 

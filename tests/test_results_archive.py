@@ -86,3 +86,25 @@ def test_bad_metric_value_is_rejected(tmp_path: Path) -> None:
     p.write_text(json.dumps(rec) + "\n")
     with pytest.raises(ArchiveError, match=r"f\.jsonl:1: metric 'ate_rmse'"):
         read_archive(p)
+
+
+def test_cli_export_writes_one_file_per_sweep_and_import_reads_them(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from adaptslam.paths import PROJECT_ROOT
+
+    _store(tmp_path / "a.sqlite", 2).close()
+
+    def cli(*a: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "adaptslam.cli", "results", *a],
+                              cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60)
+
+    p = cli("export", "--db", str(tmp_path / "a.sqlite"), "--out", str(tmp_path / "arch"))
+    assert p.returncode == 0, p.stderr
+    assert "2 runs added" in p.stdout and (tmp_path / "arch" / "fig6.jsonl").is_file()
+    p = cli("import", "--db", str(tmp_path / "b.sqlite"), "--out", str(tmp_path / "arch"))
+    assert p.returncode == 0 and "2 runs added" in p.stdout, p.stderr
+    (tmp_path / "bad.jsonl").write_text("{oops\n")
+    p = cli("import", str(tmp_path / "bad.jsonl"), "--db", str(tmp_path / "b.sqlite"))
+    assert p.returncode == 2 and "bad.jsonl:1: not JSON" in p.stderr
