@@ -146,11 +146,11 @@ def plan(specs: Sequence[RunSpec], store: Any, max_runs: int | None = None
          ) -> tuple[list[RunSpec], list[RunSpec]]:
     """(to run, already complete). `max_runs` caps the runs to do (after skipping)."""
     done = set()
-    keys = [run_id(s) for s in specs]
-    for i in range(0, len(keys), 500):          # SQLite variable limit
-        done |= completed_keys(store, keys[i:i + 500])
-    todo = [s for s in specs if run_id(s) not in done]
-    skip = [s for s in specs if run_id(s) in done]
+    ids = [run_id(s) for s in specs]
+    for i in range(0, len(ids), 500):           # SQLite variable limit
+        done |= completed_keys(store, ids[i:i + 500])
+    todo = [s for s, i in zip(specs, ids, strict=True) if i not in done]
+    skip = [s for s, i in zip(specs, ids, strict=True) if i in done]
     if max_runs is not None:
         todo = todo[:max(0, max_runs)]
     return todo, skip
