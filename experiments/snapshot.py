@@ -26,6 +26,10 @@ def code_revision() -> str | None:
 
 
 
+class NoSnapshotError(ValueError):
+    """No exported snapshot folder matches the requested revision."""
+
+
 def resolve_commit(rev: str) -> str | None:
     """The full hash of commit `rev` (a hash prefix, HEAD, a tag) in the project's git, or
     None when git does not know it."""
@@ -73,7 +77,8 @@ def find_snapshot(dest_root: Path, rev_prefix: str) -> tuple[Path, str]:
         raise ValueError(f"--snapshot-at {rev_prefix!r}: give at least 7 hex digits")
     hits = [h for h in have if h.startswith(rev_prefix[:12])]
     if len(hits) != 1:
-        raise ValueError(f"--snapshot-at {rev_prefix!r}: {len(hits)} snapshots match in "
+        err = NoSnapshotError if not hits else ValueError
+        raise err(f"--snapshot-at {rev_prefix!r}: {len(hits)} snapshots match in "
                          f"{dest_root} (have: {', '.join(have) or 'none'})")
     # the runs record the full revision, as an --snapshot sweep does (report sections key on it)
     return dest_root / hits[0], resolve_commit(hits[0]) or hits[0]
@@ -84,9 +89,9 @@ def snapshot_at(dest_root: Path, rev_prefix: str) -> tuple[Path, str]:
     machine, exported now from the project's git when it knows that commit."""
     try:
         return find_snapshot(dest_root, rev_prefix)
-    except ValueError as e:
-        full = resolve_commit(rev_prefix) if len(rev_prefix) >= 7 else None
-        if full is None or not str(e).startswith(f"--snapshot-at {rev_prefix!r}: 0 "):
+    except NoSnapshotError as e:
+        full = resolve_commit(rev_prefix)
+        if full is None:
             raise ValueError(f"{e}; and git knows no commit {rev_prefix!r}") from None
         return export_snapshot(dest_root, full)
 
