@@ -81,7 +81,9 @@ def register(subparsers: Any) -> None:
             "docs/results/<sweep>.jsonl, meant to be committed); `import` adds archived runs to "
             "the store, so `adaptslam sweep NAME --trials N --snapshot-at REV` on a new machine "
             "runs only the trials still missing at revision REV, and `adaptslam paper-report` "
-            "pools them. Importing never overwrites a run the store already holds."),
+            "pools them. Importing never overwrites a run the store already holds. Export first "
+            "stores each edge run's loop audit (experiments.loop_audit) from its run folder, so "
+            "reports built from the archive alone keep the per-run edge-map tables."),
     )
     pa.add_argument("action", choices=("export", "import"))
     pa.add_argument("files", nargs="*", type=Path,
@@ -212,6 +214,12 @@ def _results(args: argparse.Namespace) -> int:
             return 0
         if args.files:
             raise ValueError("results export writes <out>/<sweep>.jsonl; give --out, not files")
+        from experiments.loop_audit import store_run_audits
+
+        stored, bad = store_run_audits(st)     # the loop audit travels with the run
+        if stored or bad:
+            print(f"loop audit stored with {stored} runs (from their run folders)"
+                  + (f"; {bad} run folders not auditable" if bad else ""))
         by_sweep: dict[str, list[str]] = defaultdict(list)
         for r in st.runs(status="complete"):
             sweep = r["extra"].get("sweep")

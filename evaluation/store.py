@@ -179,6 +179,18 @@ class ResultsStore:
         except sqlite3.IntegrityError as e:
             raise KeyError(f"no run {run_id!r} in {self.path}: {e}") from None
 
+    def update_extra(self, run_id: str, values: dict[str, Any]) -> None:
+        """Merge `values` into a run's extra_json, keeping its row and metrics (add_run would
+        replace both). KeyError if the run is absent."""
+        with self._conn:
+            row = self._conn.execute("SELECT extra_json FROM runs WHERE run_id = ?",
+                                     (run_id,)).fetchone()
+            if row is None:
+                raise KeyError(f"no run {run_id!r} in {self.path}")
+            extra = {**json.loads(row["extra_json"] or "{}"), **values}
+            self._conn.execute("UPDATE runs SET extra_json = ? WHERE run_id = ?",
+                               (json.dumps(extra, sort_keys=True, default=str), run_id))
+
     def get_run(self, run_id: str) -> dict[str, Any]:
         """The run row with config/versions/extra decoded; KeyError if absent."""
         row = self._conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()

@@ -12,7 +12,7 @@ some way apart that still overlap). Times are sequence seconds; poses world ← 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -176,3 +176,46 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
             + (f"{100 * c['far_frames']:.0f} %" if c else "–")
             + f" | {r['revisit_queries']} | {r['loops']} ({r['true_loops']}) |")
     return "\n".join(lines)
+
+
+AUDIT_KEY = "loop_audit"      # extra_json key of a stored audit: {"params": {...}, "row": run_row}
+
+
+def _plain(x: Any) -> Any:
+    """`x` with numpy scalars/arrays made JSON-native (for extra_json)."""
+    import json
+
+    return json.loads(json.dumps(x, default=lambda v: v.tolist() if hasattr(v, "tolist")
+                                 else str(v)))
+
+
+def store_run_audits(store: Any, params: AuditParams | None = None,
+                     groundtruth: Callable[[str], Any] | None = None) -> tuple[int, int]:
+    """Compute and store (extra_json AUDIT_KEY) the run_row of every complete sweep run whose
+    device folder still holds its edge map and whose row has no audit yet, so that reports
+    built from the results archive alone (another machine) keep the per-run loop audit.
+    `groundtruth(sequence)` loads a sequence's ground truth (default sequences.load_groundtruth).
+    Returns (stored, not auditable: folder present but a file malformed or missing)."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    if groundtruth is None:
+        from sequences import load_groundtruth as groundtruth
+    p = params or AuditParams()
+    gts: dict[str, Any] = {}
+    stored = bad = 0
+    for r in store.runs(status="complete"):
+        ex, src = r["extra"], r["extra"].get("source_dir")
+        if AUDIT_KEY in ex or not src or not (Path(src) / "global_map.txt").is_file():
+            continue
+        seq = (ex.get("spec") or {}).get("sequence") or r["sequence"]
+        try:
+            if seq not in gts:
+                gts[seq] = groundtruth(seq)
+            row = run_row(src, gts[seq], p)
+        except (ValueError, OSError, KeyError):
+            bad += 1
+            continue
+        store.update_extra(r["run_id"], {AUDIT_KEY: {"params": asdict(p), "row": _plain(row)}})
+        stored += 1
+    return stored, bad

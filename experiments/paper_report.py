@@ -20,6 +20,7 @@ import numpy as np
 
 from adaptslam.paths import atomic_write_text
 from experiments import claims as cl
+from experiments.loop_audit import AUDIT_KEY
 from experiments.sweeps import PAPER_SEQUENCES, SWEEPS, Sweep
 
 MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "upload_policy",
@@ -53,7 +54,8 @@ def load_rows(store: Any) -> list[dict[str, Any]]:
                      "metrics": mets, "error": r["extra"].get("error"),
                      "seconds": r["extra"].get("seconds"),
                      "code_rev": r["extra"].get("code_rev") or UNPINNED,
-                     "source_dir": r["extra"].get("source_dir")})
+                     "source_dir": r["extra"].get("source_dir"),
+                     "loop_audit": (r["extra"].get(AUDIT_KEY) or {}).get("row")})
     return rows
 
 
@@ -378,28 +380,33 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
 
 
 def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
-    """Per run with an edge map on disk (its device folder's global_map.txt): the loop audit
-    (experiments.loop_audit.run_row): what reached the edge, how it covers the run, loops."""
+    """Per complete run with an edge: the loop audit (experiments.loop_audit.run_row) stored
+    with the run (`adaptslam results export` stores it, so it travels in the archive), else
+    computed from its device folder when that is on this machine: what reached the edge, how
+    it covers the run, loops."""
     from experiments.loop_audit import markdown_table, run_row
     from sequences import load_groundtruth
 
-    done = [r for r in rows if r["status"] == "complete" and r.get("source_dir")
-            and (Path(r["source_dir"]) / "global_map.txt").is_file()]
-    if not done:
+    edged = [r for r in rows if r["status"] == "complete" and r["spec"].get("edge") != "none"]
+    if not edged:
         return []
     gts: dict[str, Any] = {}
-    audited, errors = [], 0
-    for r in sorted(done, key=lambda r: (_canon(r["spec"]["constraint"]),
-                                         r["spec"]["policy"], r["spec"]["seed"])):
-        s = r["spec"]
-        try:
-            if s["sequence"] not in gts:
-                gts[s["sequence"]] = load_groundtruth(s["sequence"])
-            a = run_row(r["source_dir"], gts[s["sequence"]])
-        except (ValueError, OSError, KeyError):
-            errors += 1
-            continue
-        a["run"] = f"`{r['run_id']}` seed {s['seed']}"
+    audited, errors, absent = [], 0, 0
+    for r in sorted(edged, key=lambda r: (_canon(r["spec"]["constraint"]),
+                                          r["spec"]["policy"], r["spec"]["seed"])):
+        s, a = r["spec"], r.get("loop_audit")
+        if a is None:
+            if not (r.get("source_dir") and (Path(r["source_dir"]) / "global_map.txt").is_file()):
+                absent += 1
+                continue
+            try:
+                if s["sequence"] not in gts:
+                    gts[s["sequence"]] = load_groundtruth(s["sequence"])
+                a = run_row(r["source_dir"], gts[s["sequence"]])
+            except (ValueError, OSError, KeyError):
+                errors += 1
+                continue
+        a = {**a, "run": f"`{r['run_id']}` seed {s['seed']}"}
         if a.get("upload_policy") is None:       # code whose summary did not record it
             a["upload_policy"] = f"{s.get('upload_policy')}*"
         audited.append(a)
@@ -408,7 +415,9 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
     return ["", "<details><summary>Edge map per run (`adaptslam loop-audit --markdown`: acked "
             "= keyframes the edge stored; span = edge keyframes' times; frames > 5 s = device "
             f"frames more than 5 s from every edge keyframe; {len(audited)} runs"
-            + (f", {errors} not auditable" if errors else "") + ")</summary>", "",
+            + (f", {errors} not auditable" if errors else "")
+            + (f", {absent} without a stored audit or run folder here" if absent else "")
+            + ")</summary>", "",
             markdown_table(audited), "", "\\* upload policy from the run's spec: the run's "
             "summary does not record it.", "", "</details>"]
 

@@ -91,3 +91,47 @@ def test_run_row_reads_a_run_folder_and_the_table_shows_what_uploaded(tmp_path) 
     assert len(table) == 4 and table[0].count("|") == table[1].count("|") == table[2].count("|")
     assert "| r123 | foot3 | orbbuf (random) | 0.123 | 0.045 | 7 | 80 | 20 (25 %) | 2 |" \
         in table[2]
+
+
+def test_stored_audit_travels_in_the_archive_and_reports_without_the_folder(tmp_path) -> None:
+    """`results export` stores each edge run's audit with the run: after export → import on a
+    'new machine' (run folder gone), the paper report's edge-map table still has the run."""
+    import json
+    import shutil
+
+    from evaluation.archive import export_runs, import_runs
+    from evaluation.store import ResultsStore
+    from experiments.loop_audit import AUDIT_KEY, store_run_audits
+    from experiments.paper_report import _audit_section, load_rows
+
+    gt = _two_laps()
+    d = tmp_path / "runs" / "k1" / "device"
+    d.mkdir(parents=True)
+    _write_tum(d / "trajectory.txt", gt, np.arange(gt.t_s.size))
+    _write_tum(d / "global_map.txt", gt, np.arange(0, gt.t_s.size, 20))
+    (d / "summary.json").write_text(json.dumps({
+        "policy": "adaptslam", "upload_policy": "adaptslam", "keyframes": 40,
+        "ate": {"rmse_m": 0.05}, "edge_link": {"uploaded": 40, "resent": 0},
+        "global_map": {"loop_t_s": [[2.0, 22.0]], "ate": {"rmse_m": 0.02}}}))
+    spec = {"sequence": "SYN", "policy": "adaptslam", "seed": 0, "edge": "zenoh",
+            "constraint": {"kind": "bandwidth", "value": 40.0}, "upload_policy": "adaptslam"}
+    old = ResultsStore(tmp_path / "old.sqlite")
+    old.add_run({"run_id": "k1", "sequence": "SYN", "policy": "adaptslam", "seed": 0,
+                 "status": "complete", "spec": spec, "sweep": "fig5", "source_dir": str(d)})
+    old.add_metrics("k1", {"ate_rmse": (0.05, "m")})
+    assert store_run_audits(old, groundtruth=lambda seq: gt) == (1, 0)
+    assert store_run_audits(old, groundtruth=lambda seq: gt) == (0, 0)    # stored once
+    assert old.metrics("k1") == {"ate_rmse": (0.05, "m")}                # metrics kept
+    assert old.get_run("k1")["extra"][AUDIT_KEY]["row"]["true_loops"] == 1
+    export_runs(old, tmp_path / "fig5.jsonl", ["k1"])
+    shutil.rmtree(tmp_path / "runs")                                      # another machine
+    new = ResultsStore(tmp_path / "new.sqlite")
+    import_runs(new, tmp_path / "fig5.jsonl")
+    table = "\n".join(_audit_section(load_rows(new)))
+    assert "`k1` seed 0" in table and "| 0.050 | 0.020 |" in table and "1 runs" in table
+    # a run whose folder is gone and that has no stored audit is counted, not silently dropped
+    new.add_run({"run_id": "k2", "sequence": "SYN", "policy": "adaptslam", "seed": 1,
+                 "status": "complete", "spec": {**spec, "seed": 1}, "sweep": "fig5",
+                 "source_dir": str(d)})
+    assert "1 without a stored audit or run folder here" in "\n".join(
+        _audit_section(load_rows(new)))
