@@ -75,15 +75,17 @@ def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
     """Rows belonging to `sweep`, keyed by variant (max_frames, edge, code revision: runs of
     different code are never pooled into one claim): the row's spec matches
     one of the sweep's cells in everything but the sequence, and the sequence is one of the
-    sweep's or a stand-in outside the paper's set (e.g. euroc-micro via --sequences)."""
+    sweep's or a stand-in outside every sweep's set (e.g. euroc-micro via --sequences; not
+    fig2-degraded's render, whose cells are fig2's)."""
     from dataclasses import asdict
 
     cells = {_sig({**asdict(s), "constraint": asdict(s.constraint)})
              for s in sweep.expand(trials=1)}
+    named = {*PAPER_SEQUENCES, *(q for sw in SWEEPS.values() for q in sw.sequences)}
     out: dict[tuple[Any, Any, str], list[dict]] = defaultdict(list)
     for r in rows:
         seq = r["spec"].get("sequence")
-        if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in PAPER_SEQUENCES):
+        if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in named):
             out[(r["spec"].get("max_frames"), r["spec"].get("edge"),
                  str(r.get("code_rev") or UNPINNED))].append(r)
     return out
@@ -185,9 +187,11 @@ def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
                 else:
                     out[n] = f"render on the real trajectory + real IMU ({have[0][7:]})"
                 continue
-            k = load_sequence(n).kind
-            out[n] = "render on the real trajectory + real IMU" if k == "render" \
-                else f"real images ({k})"
+            seq = load_sequence(n)
+            prof = (seq.meta.get("profile") or {}).get("name", "clean")
+            out[n] = (f"render on the real trajectory + real IMU ({prof} images, "
+                      "sequences.render.profile)" if seq.kind == "render"
+                      else f"real images ({seq.kind})")
         except Exception as e:  # a report must not die on one missing sequence
             out[n] = f"not available here ({type(e).__name__}: {str(e)[:120]})"
     return out

@@ -323,6 +323,12 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           notes="as fig6, but the keyframe rule sees local mapping busy for its wall time × 4, "
           "so the 0.25× device inserts keyframes at the 1× cadence (fig6 makes ≈ 2.7-3× as "
           "many) and the trace share is fig5's 0.003 instead of FIG6_SHARE"),
+    Sweep("fig2-degraded", "Sensitivity (not in the paper): Fig. 2 V on degraded renders "
+          "(half contrast, 3 grey levels of noise, 10 ms motion blur)",
+          "local", ("V102-0-degraded",), (STEREO,), ALL_POLICIES,
+          notes="clean renders leave the device about 10x more accurate than the paper's and "
+          "the policies within trial noise; this asks whether the ordering appears on harder "
+          "images. Needs `adaptslam sequences render V102 --profile degraded`"),
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),

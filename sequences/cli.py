@@ -56,7 +56,7 @@ def register(subparsers: Any) -> None:
                         "textured room (8 x 8.5 x 3.5 m for EuRoC Vicon room 1, 7 x 5.8 x 3 m for "
                         "TUM-VI: estimates enclosing all ground truth with margin) with boxes; "
                         "writes ASL layout with the real IMU stream and ground truth. "
-                        "Output: <cache>/renders/<name>-<seed>"
+                        "Output: <cache>/renders/<name>-<seed>[-<profile>]"
                         "[-s<start>][-n<frames>], loadable by `sequences info`/load_sequence. "
                         "Deterministic per seed, parallel, cached (skipped if an identical "
                         "render exists), atomic (temp dir + rename).")
@@ -69,6 +69,12 @@ def register(subparsers: Any) -> None:
                     "[-n<frames>])")
     pr.add_argument("--seed", type=int, default=0, help="scene/texture seed (default 0)")
     pr.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    pr.add_argument("--profile", default="clean", metavar="NAME",
+                    help="image degradation profile (sequences.render.profile): clean (default; "
+                    "1 grey level of noise) or degraded (half contrast, 3 grey levels of noise, "
+                    "10 ms motion blur; 3× the render time). A non-clean render's folder is "
+                    "<name>-<seed>-<profile>, used by naming it as the sequence "
+                    "(e.g. V102-0-degraded); the catalogue name always means the clean render")
     pr.add_argument("--force", action="store_true", help="re-render even if cached")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.set_defaults(func=_render)
@@ -122,7 +128,7 @@ def _render(args: argparse.Namespace) -> int:
     summary = render_sequence(
         args.name, frames=args.frames, start=args.start, seed=args.seed,
         out=Path(args.out) if args.out else None, workers=args.workers, force=args.force,
-        progress=not args.no_progress,
+        progress=not args.no_progress, profile=args.profile,
     )
     print(summary["line"])
     return 0

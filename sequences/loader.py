@@ -14,9 +14,10 @@ DEFAULT_SEED = 0
 
 
 def render_dir(name: str, seed: int = DEFAULT_SEED, frames: int | None = None,
-               start: int = 0) -> Path:
-    """Where a render lives: cache_root()/renders/<name>-<seed>[-s<start>][-n<frames>]."""
-    tag = f"{name}-{seed}"
+               start: int = 0, profile: str = "clean") -> Path:
+    """Where a render lives: cache_root()/renders/<name>-<seed>[-<profile>][-s<start>]
+    [-n<frames>] (no profile part for the clean profile)."""
+    tag = f"{name}-{seed}" + ("" if profile == "clean" else f"-{profile}")
     if start:
         tag += f"-s{start}"
     if frames is not None:

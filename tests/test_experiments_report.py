@@ -156,6 +156,27 @@ def test_ablation_runs_are_not_pooled_into_the_figure(tmp_path: Path) -> None:
         assert [r["metrics"]["ate_rmse"] for r in got] == [v], name
 
 
+def test_degraded_render_runs_stay_in_their_own_sweep(tmp_path: Path) -> None:
+    """fig2-degraded's cells are fig2's (and table1's) on a render folder outside the paper's
+    names: they are not pooled into fig2 or table1 as a stand-in sequence (euroc-micro is)."""
+    from experiments.paper_report import load_rows, sweep_rows
+
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        for name, seq, v in (("fig2", "V102", 0.02), ("fig2-degraded", "V102-0-degraded", 0.3),
+                             ("fig2", "euroc-micro", 0.01)):
+            s = get_sweep(name).expand(trials=1, policies=("adaptslam",), sequences=(seq,),
+                                       modes=("V",))[0]
+            rid = st.add_run({**store_meta(s, name), "status": "complete", "code_rev": "a1"})
+            st.add_metrics(rid, {"ate_rmse": (v, "m")})
+    with ResultsStore(db) as st:
+        rows = load_rows(st)
+    for name, want in (("fig2", [0.02, 0.01]), ("table1", [0.02, 0.01]),
+                       ("fig2-degraded", [0.3, 0.01])):     # a stand-in fits any sweep
+        got = [r for rs in sweep_rows(get_sweep(name), rows).values() for r in rs]
+        assert sorted(r["metrics"]["ate_rmse"] for r in got) == sorted(want), name
+
+
 def test_edge_runs_get_a_per_run_audit_table(tmp_path: Path) -> None:
     """A fig6 run whose device folder holds an edge map: the section lists it with its
     coverage (the edge map stops half way) and the upload policy the run recorded."""

@@ -9,11 +9,13 @@ tiles whose ray cone can meet the box's bounding sphere. Arithmetic is elementwi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from sequences.render.camera import CameraRays
+from sequences.render.profile import MID_GREY
 from sequences.render.scene import MIP_LEVELS, TEXELS_PER_M, Scene
 
 F32 = np.float32
@@ -135,9 +137,36 @@ def sensor_noise(shape: tuple[int, ...], seed: int) -> np.ndarray:
 
 
 def render_view(scene: Scene, cam: CameraRays, T_W_C: np.ndarray, noise_seed: int | None = None,
-                noise_sigma: float = 1.0, with_geometry: bool = False
-                ) -> tuple[np.ndarray, ViewGeometry | None]:
-    """Render one raw camera image (uint8 H x W) at pose T_W_C (world <- camera, 4x4)."""
+                noise_sigma: float = 1.0, with_geometry: bool = False, contrast: float = 1.0,
+                blur_T_W_C: Sequence[np.ndarray] = ()) -> tuple[np.ndarray, ViewGeometry | None]:
+    """Render one raw camera image (uint8 H x W) at pose T_W_C (world <- camera, 4x4).
+    Motion blur: the radiance at the poses `blur_T_W_C` is averaged with T_W_C's (geometry is
+    T_W_C's). `contrast` scales the image about mid-grey before the noise is added."""
+    t, face, d, img = _radiance(scene, cam, T_W_C)
+    if len(blur_T_W_C):
+        for T in blur_T_W_C:
+            img += _radiance(scene, cam, T)[3]
+        img *= F32(1.0 / (1 + len(blur_T_W_C)))
+    if contrast != 1.0:
+        img -= F32(MID_GREY)
+        img *= F32(contrast)
+        img += F32(MID_GREY)
+    if noise_seed is not None and noise_sigma > 0:
+        img += sensor_noise(img.shape, noise_seed) * F32(noise_sigma)
+    img += F32(0.5)
+    np.clip(img, 0, 255, out=img)
+    out = unpermute(img.astype(np.uint8), cam)
+    geom = None
+    if with_geometry:
+        p = T_W_C[:3, 3].astype(F32)[:, None, None] + d * t[None]
+        geom = ViewGeometry(unpermute(t, cam), unpermute(np.moveaxis(p, 0, -1), cam),
+                            unpermute(face, cam))
+    return out, geom
+
+
+def _radiance(scene: Scene, cam: CameraRays, T_W_C: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ray length t, face, ray directions d, float32 radiance image), in the rays' order."""
     import cv2
 
     t, face, d = cast(scene, cam, T_W_C)
@@ -171,14 +200,4 @@ def render_view(scene: Scene, cam: CameraRays, T_W_C: np.ndarray, noise_seed: in
         img += w * cv2.remap(scene.mip_atlas, sx, sy, cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_REFLECT)
     img *= col(9)
-    if noise_seed is not None and noise_sigma > 0:
-        img += sensor_noise(img.shape, noise_seed) * F32(noise_sigma)
-    img += F32(0.5)
-    np.clip(img, 0, 255, out=img)
-    out = unpermute(img.astype(np.uint8), cam)
-    geom = None
-    if with_geometry:
-        p = T_W_C[:3, 3].astype(F32)[:, None, None] + d * t[None]
-        geom = ViewGeometry(unpermute(t, cam), unpermute(np.moveaxis(p, 0, -1), cam),
-                            unpermute(face, cam))
-    return out, geom
+    return t, face, d, img

@@ -17,12 +17,12 @@ from sequences.calibration import StereoCalibration, read_kalibr_calibration
 from sequences.catalogue import CATALOGUE, ROOM_SEQUENCES, CatalogueEntry, get_entry
 from sequences.csvio import read_timestamps
 from sequences.render.camera import CameraRays, camera_rays
+from sequences.render.profile import PROFILES, RenderProfile
 from sequences.render.raycast import ViewGeometry, render_view
 from sequences.render.scene import Scene, build_scene, load_patch_images
 from sequences.trajectory import Trajectory, read_groundtruth_csv
 
 RENDERER_VERSION = "1"
-NOISE_SIGMA = 1.0        # grey levels of Gaussian sensor noise
 PATCH_SOURCE = "datasets/euroc-micro"
 
 
@@ -47,10 +47,12 @@ class RenderPlan:
     t_ns: np.ndarray
     room_trajectories: list[np.ndarray]
     inputs: dict[str, str]      # shared-relative path -> sha256
+    profile: RenderProfile = PROFILES["clean"]
 
 
 def plan_render(name: str, seed: int, shared: Path, start: int = 0,
-                frames: int | None = None) -> RenderPlan:
+                frames: int | None = None, profile: RenderProfile | None = None
+                ) -> RenderPlan:
     """Read ground truth, timestamps, calibration; select frames; hash every input file."""
     entry = get_entry(name)
     if entry.url is None:
@@ -76,7 +78,8 @@ def plan_render(name: str, seed: int, shared: Path, start: int = 0,
         inputs[rel] = sha256_file(shared / rel)
     patch_csv = f"{PATCH_SOURCE}/mav0/cam0/data.csv"
     inputs[patch_csv] = sha256_file(shared / patch_csv)
-    return RenderPlan(entry, seed, shared, calib, gt, sel, trajs, inputs)
+    return RenderPlan(entry, seed, shared, calib, gt, sel, trajs, inputs,
+                      profile or PROFILES["clean"])
 
 
 @dataclass
@@ -94,12 +97,14 @@ class Renderer:
     T_W_C1: np.ndarray
     groundtruth: Trajectory
     inputs: dict[str, str]      # shared-relative path -> sha256
+    profile: RenderProfile = PROFILES["clean"]
 
     @classmethod
     def for_sequence(cls, name: str, seed: int, shared: Path, start: int = 0,
-                     frames: int | None = None) -> Renderer:
+                     frames: int | None = None, profile: RenderProfile | None = None
+                     ) -> Renderer:
         """Build the renderer for catalogue sequence `name` (frames [start, start+frames))."""
-        return cls.from_plan(plan_render(name, seed, shared, start, frames))
+        return cls.from_plan(plan_render(name, seed, shared, start, frames, profile))
 
     @classmethod
     def from_plan(cls, plan: RenderPlan) -> Renderer:
@@ -111,7 +116,7 @@ class Renderer:
         cam1 = camera_rays(c.K1, c.D1, c.distortion_model, c.width, c.height)
         T_W_B = plan.groundtruth.poses(plan.t_ns)
         return cls(plan.entry, plan.seed, c, scene, cam0, cam1, plan.t_ns, T_W_B @ c.T_B_C0,
-                   T_W_B @ c.T_B_C1, plan.groundtruth, plan.inputs)
+                   T_W_B @ c.T_B_C1, plan.groundtruth, plan.inputs, plan.profile)
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -123,8 +128,23 @@ class Renderer:
         # which --start/--frames window it was rendered in
         key = hashlib.sha256(f"{self.seed}:{int(self.t_ns[i])}".encode()).digest()
         noise = 2 * int.from_bytes(key[:4], "little")
-        left, g0 = render_view(self.scene, self.cam0, self.T_W_C0[i], noise, NOISE_SIGMA,
-                               with_geometry)
-        right, g1 = render_view(self.scene, self.cam1, self.T_W_C1[i], noise + 1, NOISE_SIGMA,
-                                with_geometry)
+        pr = self.profile
+        blur0, blur1 = self._blur_poses(i)
+        left, g0 = render_view(self.scene, self.cam0, self.T_W_C0[i], noise, pr.noise_sigma,
+                               with_geometry, pr.contrast, blur0)
+        right, g1 = render_view(self.scene, self.cam1, self.T_W_C1[i], noise + 1,
+                                pr.noise_sigma, with_geometry, pr.contrast, blur1)
         return left, right, g0, g1
+
+    def _blur_poses(self, i: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Left and right camera poses T_W_C of frame i's blur subframes (the profile's
+        offsets, clamped to the ground truth's span)."""
+        off = self.profile.subframe_offsets_s()
+        if not off:
+            return [], []
+        gt_t = self.groundtruth.t_ns
+        t = np.clip(int(self.t_ns[i]) + np.round(np.asarray(off) * 1e9).astype(np.int64),
+                    gt_t[0], gt_t[-1])
+        T_W_B = self.groundtruth.poses(t)
+        c = self.calib
+        return list(T_W_B @ c.T_B_C0), list(T_W_B @ c.T_B_C1)

@@ -1,6 +1,7 @@
 """`render_sequence`: render a catalogue sequence into ASL layout — cached, atomic, parallel.
 
-Output (under cache_root()/renders/<name>-<seed>[-s<start>][-n<frames>] unless --out):
+Output (under cache_root()/renders/<name>-<seed>[-<profile>][-s<start>][-n<frames>] unless
+--out; no profile part for the clean profile, sequences.render.profile):
 mav0/cam0|cam1/{data/<t_ns>.png, data.csv, sensor.yaml}, mav0/imu0/{data.csv, sensor.yaml}
 (the real IMU rows of the rendered span ±0.1 s, copied verbatim),
 mav0/state_groundtruth_estimate0/data.csv (the real ground-truth rows, verbatim),
@@ -26,6 +27,7 @@ from adaptslam.paths import atomic_write_text, shared_root
 from sequences.asl import RENDER_MANIFEST
 from sequences.calibration import camera_sensor_yaml, imu_sensor_yaml
 from sequences.loader import render_dir
+from sequences.render.profile import RenderProfile, get_profile
 from sequences.render.renderer import RENDERER_VERSION, Renderer, RenderPlan, plan_render
 
 PNG_PARAMS = None     # set lazily (needs cv2)
@@ -118,6 +120,7 @@ def _inputs_hash(plan: RenderPlan, start: int, frames: int | None) -> str:
     key = json.dumps({
         "renderer_version": RENDERER_VERSION, "source": _source_hash(), "name": plan.entry.name,
         "seed": plan.seed, "start": start, "frames": frames, "inputs": plan.inputs,
+        "profile": plan.profile.to_dict(),
         "t_ns": hashlib.sha256(plan.t_ns.tobytes()).hexdigest(),
     }, sort_keys=True)
     return hashlib.sha256(key.encode()).hexdigest()
@@ -129,7 +132,7 @@ def _manifest(r: Renderer, start: int, frames: int | None, inputs_hash: str) -> 
         "sequence": r.entry.name, "title": r.entry.title, "family": r.entry.family,
         "kind": "render", "seed": r.seed, "start": start, "frames": len(r),
         "t0_ns": int(r.t_ns[0]), "t1_ns": int(r.t_ns[-1]),
-        "renderer_version": RENDERER_VERSION,
+        "renderer_version": RENDERER_VERSION, "profile": r.profile.to_dict(),
         "inputs_hash": inputs_hash, "inputs": r.inputs,
         "room": r.entry.room, "room_lo_m": s.room_lo.tolist(), "room_hi_m": s.room_hi.tolist(),
         "boxes_m": [[lo.tolist(), hi.tolist()] for lo, hi in zip(s.box_lo, s.box_hi, strict=True)],
@@ -140,8 +143,9 @@ def _manifest(r: Renderer, start: int, frames: int | None, inputs_hash: str) -> 
 
 def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: int = 0,
                     out: Path | None = None, workers: int | None = None, force: bool = False,
-                    progress: bool = True) -> dict[str, Any]:
-    """Render (or reuse a cached render of) `name`; returns a summary dict with 'line'."""
+                    progress: bool = True, profile: str = "clean") -> dict[str, Any]:
+    """Render (or reuse a cached render of) `name` with render profile `profile`
+    (sequences.render.profile; ValueError if unknown); returns a summary dict with 'line'."""
     import cv2
 
     # OpenCV's thread pool does not survive fork(): keep cv2 single-threaded while rendering
@@ -149,18 +153,20 @@ def render_sequence(name: str, frames: int | None = None, start: int = 0, seed: 
     prev_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        return _render(name, frames, start, seed, out, workers, force, progress)
+        return _render(name, frames, start, seed, out, workers, force, progress,
+                       get_profile(profile))
     finally:
         cv2.setNumThreads(prev_threads)
 
 
 def _render(name: str, frames: int | None, start: int, seed: int, out: Path | None,
-            workers: int | None, force: bool, progress: bool) -> dict[str, Any]:
+            workers: int | None, force: bool, progress: bool, profile: RenderProfile
+            ) -> dict[str, Any]:
     shared = shared_root()
     t_setup = time.perf_counter()
-    plan = plan_render(name, seed, shared, start=start, frames=frames)
+    plan = plan_render(name, seed, shared, start=start, frames=frames, profile=profile)
     out = Path(out) if out is not None else render_dir(
-        plan.entry.name, seed, None if frames is None else frames, start)
+        plan.entry.name, seed, None if frames is None else frames, start, profile.name)
     inputs_hash = _inputs_hash(plan, start, frames)
     old = out / RENDER_MANIFEST
     if not force and old.is_file():
