@@ -155,6 +155,11 @@ def _fmt(x: Any, spec: str = "") -> str:
     return "–" if x is None else format(x, spec)
 
 
+def _trace_name(trace: Any) -> Any:
+    """A trace path's file stem (const-80mbps), a trace name (foot3) as it is."""
+    return trace.rsplit("/", 1)[-1].removesuffix(".csv") if isinstance(trace, str) else trace
+
+
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """One Markdown row per run_row: what ran, its ATEs, what reached the edge and how the
     edge's keyframes cover the run (span, frames > 5 s from every edge keyframe), loops."""
@@ -169,7 +174,7 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
         span = (f"{c['first_kf_s']:.0f}–{c['last_kf_s']:.0f} of {c['trajectory_s']:.0f}"
                 if c else "–")
         lines.append(
-            f"| {r['run']} | {_fmt(r.get('trace'))} | {_fmt(r.get('policy'))} "
+            f"| {r['run']} | {_fmt(_trace_name(r.get('trace')))} | {_fmt(r.get('policy'))} "
             f"({_fmt(r.get('upload_policy'))}) | {_fmt(r.get('device_ate_m'), '.3f')} | "
             f"{_fmt(r.get('edge_map_ate_m'), '.3f')} | {_fmt(r.get('dropped'))} | "
             f"{_fmt(made)} | {_fmt(acked)}{share} | {_fmt(r.get('resent'))} | {span} | "
