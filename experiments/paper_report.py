@@ -237,7 +237,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     gmap = sweep.figure in GLOBAL_MAP_SWEEPS
     max_frames, edge, rev = variant
     label = ("full sequences" if max_frames is None else f"first {max_frames} frames") + (
-        ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}")
+        ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}") + (
+        "" if edge == sweep.edge else f", edge {edge}")    # e.g. fig2's `--edge none` runs
     L = [f"## {sweep.title} — {label}", "",
          f"Sweep `{sweep.name}` ({sweep.role} policy; {sweep.notes}); "
          f"edge path: `{edge}`; " + ("full sequences" if max_frames is None else
@@ -355,7 +356,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                         "ci": None if est is None else (est.lo, est.hi),
                         "cells": 0 if est is None else est.cells,
                         "min_trials": 0 if est is None else est.min_trials,
-                        "max_frames": max_frames, "code_rev": rev, "metric": cm})
+                        "max_frames": max_frames, "code_rev": rev, "metric": cm,
+                        "edge": None if edge == sweep.edge else edge})
         text = c.text if cm == c.metric else f"{c.text} (judged on {cm}: fallback)"
         if est is None:
             L.append(f"| {text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
@@ -477,7 +479,8 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
         kind = next(x.kind for x in cl.CLAIMS if x.text == c["claim"])
         ours = "–" if c["ours"] is None else _pct(c["ours"], kind)
         mf = ("" if c["max_frames"] is None else f" (first {c['max_frames']} frames)") + (
-            f" @{c['code_rev'][:7]}" if c.get("code_rev") else "")
+            f" @{c['code_rev'][:7]}" if c.get("code_rev") else "") + (
+            f" edge {c['edge']}" if c.get("edge") else "")
         on = {cl.GLOBAL_MAP_METRIC: " [global-map ATE]"}.get(c.get("metric") or "", "")
         if c.get("metric") and c["metric"] == next(
                 (x.fallback for x in cl.CLAIMS if x.text == c["claim"]), None):
