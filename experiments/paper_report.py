@@ -322,7 +322,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             g.update(ref)
         panels = panels or {"l_loc=any": ref}
     files = []
-    tag = ("" if max_frames is None else f"_mf{max_frames}") + f"_{rev[:7]}"
+    tag = ("" if max_frames is None else f"_mf{max_frames}") + f"_{rev[:7]}" + (
+        "" if edge == sweep.edge else f"_edge-{edge}")    # variants never share a plot file
     for panel, groups in sorted(panels.items()):
         name = f"{sweep.name}{tag}_{panel}.png".replace("/", "_").replace(" ", "")
         if sweep.figure == "table1":
