@@ -194,6 +194,24 @@ def _plain(x: Any) -> Any:
                                  else str(v)))
 
 
+def folder_audit(src: str | None, sequence: str, cache: dict[str, Any],
+                 params: AuditParams | None = None,
+                 groundtruth: Callable[[str], Any] | None = None) -> dict[str, Any] | None:
+    """run_row of the run folder `src`, or None when there is no folder or it holds no edge map
+    (global_map.txt). `cache` keeps loaded ground truths by sequence; `groundtruth(sequence)`
+    loads one (default sequences.load_groundtruth). ValueError/OSError/KeyError when a file of
+    the folder is malformed or missing."""
+    from pathlib import Path
+
+    if not src or not (Path(src) / "global_map.txt").is_file():
+        return None
+    if sequence not in cache:
+        if groundtruth is None:
+            from sequences import load_groundtruth as groundtruth
+        cache[sequence] = groundtruth(sequence)
+    return run_row(src, cache[sequence], params)
+
+
 def store_run_audits(store: Any, params: AuditParams | None = None,
                      groundtruth: Callable[[str], Any] | None = None) -> tuple[int, int]:
     """Compute and store (extra_json AUDIT_KEY) the run_row of every complete sweep run whose
@@ -202,24 +220,21 @@ def store_run_audits(store: Any, params: AuditParams | None = None,
     `groundtruth(sequence)` loads a sequence's ground truth (default sequences.load_groundtruth).
     Returns (stored, not auditable: folder present but a file malformed or missing)."""
     from dataclasses import asdict
-    from pathlib import Path
 
-    if groundtruth is None:
-        from sequences import load_groundtruth as groundtruth
     p = params or AuditParams()
     gts: dict[str, Any] = {}
     stored = bad = 0
     for r in store.runs(status="complete"):
-        ex, src = r["extra"], r["extra"].get("source_dir")
-        if AUDIT_KEY in ex or not src or not (Path(src) / "global_map.txt").is_file():
+        ex = r["extra"]
+        if AUDIT_KEY in ex:
             continue
         seq = (ex.get("spec") or {}).get("sequence") or r["sequence"]
         try:
-            if seq not in gts:
-                gts[seq] = groundtruth(seq)
-            row = run_row(src, gts[seq], p)
+            row = folder_audit(ex.get("source_dir"), seq, gts, p, groundtruth)
         except (ValueError, OSError, KeyError):
             bad += 1
+            continue
+        if row is None:
             continue
         store.update_extra(r["run_id"], {AUDIT_KEY: {"params": asdict(p), "row": _plain(row)}})
         stored += 1

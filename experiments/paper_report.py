@@ -391,8 +391,7 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
     with the run (`adaptslam results export` stores it, so it travels in the archive), else
     computed from its device folder when that is on this machine: what reached the edge, how
     it covers the run, loops."""
-    from experiments.loop_audit import markdown_table, run_row
-    from sequences import load_groundtruth
+    from experiments.loop_audit import folder_audit, markdown_table
 
     edged = [r for r in rows if r["status"] == "complete" and r["spec"].get("edge") != "none"]
     if not edged:
@@ -403,15 +402,13 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
                                           r["spec"]["policy"], r["spec"]["seed"])):
         s, a = r["spec"], r.get("loop_audit")
         if a is None:
-            if not (r.get("source_dir") and (Path(r["source_dir"]) / "global_map.txt").is_file()):
-                absent += 1
-                continue
             try:
-                if s["sequence"] not in gts:
-                    gts[s["sequence"]] = load_groundtruth(s["sequence"])
-                a = run_row(r["source_dir"], gts[s["sequence"]])
+                a = folder_audit(r.get("source_dir"), s["sequence"], gts)
             except (ValueError, OSError, KeyError):
                 errors += 1
+                continue
+            if a is None:
+                absent += 1
                 continue
         a = {**a, "run": f"`{r['run_id']}` seed {s['seed']}"}
         if a.get("upload_policy") is None:       # code whose summary did not record it

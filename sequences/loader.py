@@ -17,7 +17,9 @@ def render_dir(name: str, seed: int = DEFAULT_SEED, frames: int | None = None,
                start: int = 0, profile: str = "clean") -> Path:
     """Where a render lives: cache_root()/renders/<name>-<seed>[-<profile>][-s<start>]
     [-n<frames>] (no profile part for the clean profile)."""
-    tag = f"{name}-{seed}" + ("" if profile == "clean" else f"-{profile}")
+    from sequences.render.profile import get_profile
+
+    tag = f"{name}-{seed}" + get_profile(profile).folder_suffix()
     if start:
         tag += f"-s{start}"
     if frames is not None:
