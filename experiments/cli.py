@@ -11,7 +11,7 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep`, `paper-report` and `loop-audit` commands."""
+    """Add the `sweep`, `sweep-budget`, `paper-report` and `loop-audit` commands."""
     from experiments.sweeps import SWEEPS
 
     names = ", ".join(SWEEPS)
@@ -58,6 +58,32 @@ def register(subparsers: Any) -> None:
                     "are per revision; `adaptslam results import docs/results/*.jsonl` brings "
                     "the committed trials into the store first)")
     ps.set_defaults(func=_sweep)
+
+    pb = subparsers.add_parser(
+        "sweep-budget", help="how many trials of the paper's sweeps fit a wall-time budget",
+        description=(
+            "Price one trial of each sweep on this machine from the wall times of the runs in "
+            "the results store (a kind of run never stored: played seconds × its edge path's "
+            "mean wall/played ratio), find the largest N for every sweep within --hours, and "
+            "say how much of it is already stored at --rev. Runs shared by two sweeps "
+            "(table1 = fig2's V102 stereo cells) count once. Import docs/results first "
+            "(`adaptslam results import`) so the prices rest on many runs."),
+    )
+    pb.add_argument("--hours", type=float, default=6.0, help="budget, h (default 6: issue 9)")
+    pb.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
+                    help="sweeps to price (default the paper's: fig2 fig3 fig4 fig5 fig6 "
+                    "table1)")
+    pb.add_argument("--edge", nargs="+", default=["fig2=none", "table1=none"],
+                    metavar="SWEEP=EDGE", help="edge path a sweep is run on, as `sweep "
+                    "--edge` (default fig2=none table1=none: the report's sections of record)")
+    pb.add_argument("--rev", default=None,
+                    help="count stored runs of this code revision (a commit prefix, as "
+                    "`sweep --snapshot-at`; default: runs stored without one)")
+    pb.add_argument("--jobs", type=int, default=2, help="in-process runs at a time (2)")
+    pb.add_argument("--max-trials", type=int, default=10, help="price N up to this (10)")
+    pb.add_argument("--db", type=Path, default=None,
+                    help=f"results store (default <results>/{DB_NAME})")
+    pb.set_defaults(func=_sweep_budget)
 
     pr = subparsers.add_parser(
         "paper-report", help="results/paper/REPORT.md: our numbers beside the paper's",
@@ -184,6 +210,48 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"  FAILED {o.spec.key} {o.spec.describe()}: {o.error}")
     print(f"  store: {db}; report: adaptslam paper-report --db {db}")
     return 0 if not summary.failed else 1
+
+
+def _sweep_budget(args: argparse.Namespace) -> int:
+    from evaluation.store import ResultsStore
+    from experiments import budget, snapshot
+    from experiments.eta import stored_walls
+    from experiments.sweeps import get_sweep
+
+    names = args.sweeps or list(budget.PAPER_SWEEPS)
+    sweeps = [get_sweep(n) for n in names]
+    edges = {}
+    for item in args.edge:
+        name, sep, edge = item.partition("=")
+        if not sep or edge not in ("none", "inproc"):
+            raise ValueError(f"--edge {item!r}: expected SWEEP=none or SWEEP=inproc")
+        if get_sweep(name).edge == "compose":
+            raise ValueError(f"--edge {item!r}: {name} runs through the compose testbed")
+        edges[name] = edge
+    db = _db(args.db)
+    if not db.is_file():
+        raise FileNotFoundError(f"results store {db} does not exist (`adaptslam results "
+                                "import` or run a sweep first)")
+    rev = (snapshot.resolve_commit(args.rev) or args.rev) if args.rev else None
+    seqs = {s.sequence for sw in sweeps for s in sw.expand(trials=1)}
+    with ResultsStore(db) as st:
+        stored = stored_walls(st)
+    seqs |= {str(d.get("sequence")) for _, d, _ in stored}
+    durations = {}
+    for name in sorted(seqs):
+        try:
+            durations[name] = budget.sequence_seconds(name)
+        except (ValueError, OSError):
+            if name in {s.sequence for sw in sweeps for s in sw.expand(trials=1)}:
+                raise
+    model = budget.fit_wall_model([(d, w) for _, d, w in stored], durations)
+    tail = f"-{rev[:12]}" if rev else ""
+    done = {rid[:-len(tail)] if tail else rid for rid, _, _ in stored
+            if (rid.endswith(tail) if tail else "-" not in rid)}
+    plan = budget.plan_budget(sweeps, args.hours * 3600.0, model, durations, done,
+                              jobs=args.jobs, max_trials=args.max_trials, edges=edges)
+    print(budget.describe(plan, rev[:7] if rev else None, model.samples))
+    return 0
 
 
 def _paper_report(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ and frame cap are the estimate."""
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from statistics import fmean
 from typing import Any
@@ -33,23 +33,41 @@ class Estimate:
                 f"times of {self.samples} stored runs{tail})")
 
 
-def _kind(spec: dict[str, Any]) -> tuple[Any, ...]:
+Kind = tuple[Any, ...]
+
+
+def kind_of(spec: Mapping[str, Any]) -> Kind:
+    """(sequence, edge, time scale, frame cap) of a stored spec dict: runs of one kind last
+    about as long as each other."""
     return (spec.get("sequence"), spec.get("edge"), float(spec.get("time_scale") or 1.0),
             spec.get("max_frames"))
+
+
+def spec_kind(spec: RunSpec) -> Kind:
+    """kind_of a RunSpec (its spec dict leaves out a time scale of 1)."""
+    return kind_of(spec.spec_dict() | {"time_scale": spec.time_scale})
+
+
+def stored_walls(store: Any) -> list[tuple[str, dict[str, Any], float]]:
+    """(run_id, spec dict, wall s) of every complete stored run that has both."""
+    out = []
+    for r in store.runs(status="complete"):
+        spec = r["extra"].get("spec")
+        wall = store.metrics(r["run_id"]).get(WALL_METRIC, (None, ""))[0]
+        if isinstance(spec, dict) and wall:
+            out.append((r["run_id"], spec, float(wall)))
+    return out
 
 
 def estimate(todo: Sequence[RunSpec], store: Any, jobs: int) -> Estimate:
     """Wall time of `todo` at `jobs` runs at a time: Σ mean stored wall time of each run's
     kind / jobs (the machine has 2 cores and a paced run uses ≈ 0.7–0.95 of one)."""
-    walls: dict[tuple[Any, ...], list[float]] = defaultdict(list)
-    for r in store.runs(status="complete"):
-        spec = r["extra"].get("spec")
-        wall = store.metrics(r["run_id"]).get(WALL_METRIC, (None, ""))[0]
-        if isinstance(spec, dict) and wall:
-            walls[_kind(spec)].append(float(wall))
+    walls: dict[Kind, list[float]] = defaultdict(list)
+    for _, spec, wall in stored_walls(store):
+        walls[kind_of(spec)].append(wall)
     secs, known, used = 0.0, 0, set()
     for s in todo:
-        k = _kind(s.spec_dict() | {"time_scale": s.time_scale})
+        k = spec_kind(s)
         if walls.get(k):
             secs += fmean(walls[k]) / max(1, jobs)
             known += 1
