@@ -118,6 +118,30 @@ class BudgetPlan:
     total_s: dict[int, float]             # trials N -> wall s of every sweep at N
     remaining_s: dict[int, float]         # trials N -> wall s still to run at the revision
     n_fit: int                            # largest N with total_s[N] ≤ budget (0: none)
+    fill: dict[str, int] = field(default_factory=dict)   # sweep -> trials, budget filled
+    fill_s: float = 0.0                   # wall s of `fill`
+
+
+def _fill(runs: Mapping[str, list[tuple[str, int, float]]], start: int, budget_s: float,
+          max_trials: int) -> tuple[dict[str, int], float]:
+    """From `start` trials of every sweep, add one trial at a time to the sweep with the
+    fewest trials (then the cheapest next trial) while it fits; a run already counted by
+    another sweep costs nothing again. runs: sweep -> [(key, trial, wall s)]."""
+    n = {name: start for name in runs}
+    counted = {k for rs in runs.values() for k, t, _ in rs if t < start}
+    spent = sum({k: w for rs in runs.values() for k, t, w in rs if t < start}.values())
+
+    def step(name: str) -> float:
+        return sum(w for k, t, w in runs[name] if t == n[name] and k not in counted)
+
+    while True:
+        fits = [nm for nm in runs if n[nm] < max_trials and spent + step(nm) <= budget_s]
+        if not fits:
+            return n, spent
+        nm = min(fits, key=lambda x: (n[x], step(x)))
+        spent += step(nm)
+        counted |= {k for k, t, _ in runs[nm] if t == n[nm]}
+        n[nm] += 1
 
 
 def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
@@ -135,6 +159,7 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
     seen: set[str] = set()
     costs: list[SweepCost] = []
     per_run: dict[str, tuple[float, int]] = {}       # key -> (wall s / jobs, trial)
+    runs: dict[str, list[tuple[str, int, float]]] = {}
     for sw in sweeps:
         sj = COMPOSE_JOBS if sw.edge == "compose" else jobs
         specs = sw.expand(trials=max_trials, edge=(edges or {}).get(sw.name))
@@ -146,6 +171,7 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
                 c.wall_per_trial_s += (secs or 0.0) / sj
                 c.priced_by_ratio += how == "ratio"
                 c.unpriced += how == "none"
+            runs.setdefault(sw.name, []).append((s.key, s.seed, (secs or 0.0) / sj))
             if s.key not in seen:
                 seen.add(s.key)
                 per_run[s.key] = ((secs or 0.0) / sj, s.seed)
@@ -157,7 +183,8 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
     remaining = {n: sum(w for k, (w, t) in per_run.items() if t < n and k not in done_keys)
                  for n in trials}
     fit = max((n for n in total if total[n] <= budget_s), default=0)
-    return BudgetPlan(budget_s, costs, total, remaining, fit)
+    fill, fill_s = _fill(runs, fit, budget_s, max_trials)
+    return BudgetPlan(budget_s, costs, total, remaining, fit, fill, fill_s)
 
 
 def describe(plan: BudgetPlan, rev: str | None, samples: int) -> str:
@@ -185,6 +212,10 @@ def describe(plan: BudgetPlan, rev: str | None, samples: int) -> str:
     else:
         verdict = (f"Not even N = 1 fits {plan.budget_s / h:.1f} h "
                    f"(N = 1 costs {plan.total_s[1] / h:.2f} h).")
+    if plan.fill and any(v > plan.n_fit for v in plan.fill.values()):
+        verdict += (" Filling the rest (fewest trials first, then the cheapest): "
+                    + ", ".join(f"{k} N={v}" for k, v in plan.fill.items())
+                    + f" ({plan.fill_s / h:.2f} h).")
     n10 = max(plan.total_s)
     tail = (f"N = {n10} for every sweep: {plan.total_s[n10] / h:.1f} h. Priced from "
             f"{samples} stored runs; front-end cache fills (≈ 1 min per sequence, once per "

@@ -121,3 +121,27 @@ def test_cli_prints_the_plan_from_a_store(tmp_path: Path) -> None:
                           "--db", str(tmp_path / "r.sqlite"), "--edge", "fig6=none"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "fig6" in bad.stderr
+
+
+def test_fill_spends_the_rest_and_leaves_no_trial_that_fits() -> None:
+    """After the uniform N, the fill's cost is the deduplicated sum over the runs it picked
+    (brute force), stays within the budget, and no sweep's next trial would still fit."""
+    sweeps = [get_sweep(n) for n in PAPER_SWEEPS]
+    kinds = {spec_kind(s) for sw in sweeps for s in sw.expand(trials=1)}
+    model = WallModel(dict.fromkeys(kinds, 100.0), {}, len(kinds))
+    one = plan_budget(sweeps, 1e12, model, DURATIONS, set(), max_trials=1).total_s[1]
+    plan = plan_budget(sweeps, 1.6 * one, model, DURATIONS, set())
+    assert plan.n_fit == 1 and any(v > 1 for v in plan.fill.values())
+    picked: dict[str, float] = {}
+    for sw in sweeps:
+        jobs = 1 if sw.edge == "compose" else 2
+        for s in sw.expand(trials=plan.fill[sw.name]):
+            picked[s.key] = 100.0 / jobs
+    assert plan.fill_s == pytest.approx(sum(picked.values()))
+    assert plan.fill_s <= 1.6 * one
+    for sw in sweeps:
+        n = plan.fill[sw.name]
+        jobs = 1 if sw.edge == "compose" else 2
+        extra = sum(100.0 / jobs for s in sw.expand(trials=n + 1)
+                    if s.seed == n and s.key not in picked)
+        assert plan.fill_s + extra > 1.6 * one or n == 10
