@@ -136,6 +136,9 @@ class Claim:
     # used instead of `metric` when no run of the sweep section recorded `metric` (the report
     # says which one it judged)
     fallback: str | None = None
+    # a breakdown of a claim by this spec field (Fig. 2 per SLAM mode): judged only in
+    # sections whose runs span several values of it (else it repeats the claim it splits)
+    breakdown_of: str | None = None
 
 
 GLOBAL_MAP_METRIC = "global_map_ate_rmse"    # RMS ATE of the edge's global map (Fig. 4)
@@ -159,6 +162,12 @@ CLAIMS: tuple[Claim, ...] = (
           "reduction", 0.70, baseline="random"),
     Claim("fig2", "Fig. 2: AdaptSLAM vs DropOldest", "reduction", 0.62, baseline="drop_oldest"),
     Claim("fig2", "Fig. 2: AdaptSLAM vs ORBBuf", "reduction", 0.42, baseline="orbbuf"),
+    *(Claim("fig2", f"Fig. 2, {short} cells only: AdaptSLAM vs {name} (paper: its V+VI "
+            "average)", "reduction", paper, baseline=base, where=(("mode", mode),),
+            breakdown_of="mode")
+      for short, mode in (("V", "stereo"), ("VI", "stereo-inertial"))
+      for name, base, paper in (("Random", "random", 0.70), ("DropOldest", "drop_oldest", 0.62),
+                                ("ORBBuf", "orbbuf", 0.42))),
     Claim("fig3", "Fig. 3: AdaptSLAM ATE increase when l_loc 30 → 10 (V102)", "increase",
           0.067, baseline="adaptslam", where=(("l_loc", 10),), against=(("l_loc", 30),)),
     Claim("fig3", "Fig. 3: at l_loc=10 AdaptSLAM 0.09 m vs Random 0.37 m", "reduction",

@@ -349,6 +349,8 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
           "|---|---|---|---|---|---|---|"]
     results = []
     for c in (c for c in cl.CLAIMS if c.sweep == sweep.figure):
+        if c.breakdown_of and len({_field(r["spec"], c.breakdown_of) for r in rows}) < 2:
+            continue
         cm = claim_metric(c, rows)
         est = cl.estimate(c.kind, claim_pairs(c, rows, cm))
         v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
@@ -462,7 +464,8 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
             all_claims += [{"sweep": name, "claim": c.text, "paper": c.paper,
                             "verdict": "insufficient data", "ours": None, "ci": None,
                             "cells": 0, "min_trials": 0, "max_frames": None}
-                           for c in cl.CLAIMS if c.sweep == sweep.figure]
+                           for c in cl.CLAIMS
+                           if c.sweep == sweep.figure and not c.breakdown_of]
             continue
         for variant in sorted(variants, key=lambda v: (v[0] is not None, v[0] or 0, str(v[1]),
                                                        v[2])):

@@ -233,3 +233,32 @@ def test_an_ablation_is_judged_on_its_figures_claims(tmp_path: Path) -> None:
     assert all(c["verdict"] == "insufficient data" for c in res["claims"] if c["sweep"] == "fig6")
     md = Path(res["report"]).read_text()
     assert "fig6-paced_a1b2c3d_ate_vs_trace.png" in md
+
+
+def test_fig2_per_mode_breakdown_only_when_a_section_has_both_modes(tmp_path: Path) -> None:
+    """With V at 3 trials and VI at 1, the V+VI claim is 'insufficient data'; the V-only
+    breakdown is judged on the V cells (same statistic as a V-only section), the VI one is
+    insufficient. A V-only section shows no breakdown (it would repeat its claims)."""
+    ate = {("stereo", "adaptslam"): 0.30, ("stereo", "random"): 1.00,
+           ("stereo-inertial", "adaptslam"): 0.5, ("stereo-inertial", "random"): 0.6}
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        for s in get_sweep("fig2").expand(trials=3, sequences=("V101", "V102"),
+                                          policies=("adaptslam", "random")):
+            if s.mode == "stereo-inertial" and s.seed > 0:
+                continue
+            for rev in ("both", *(("vonly",) if s.mode == "stereo" else ())):
+                rid = st.add_run({**store_meta(s), "run_id": f"{s.key}-{rev}",
+                                  "status": "complete", "code_rev": rev})
+                st.add_metrics(rid, {"ate_rmse": (ate[(s.mode, s.policy)], "m")})
+    res = write_paper_report(db, tmp_path / "paper", sweeps=["fig2"])
+    both = {c["claim"]: c for c in res["claims"] if c["code_rev"] == "both"}
+    vonly = {c["claim"]: c for c in res["claims"] if c["code_rev"] == "vonly"}
+    main = "Fig. 2: AdaptSLAM vs Random, RMS ATE, avg over sequences (V+VI)"
+    v_cells = "Fig. 2, V cells only: AdaptSLAM vs Random (paper: its V+VI average)"
+    vi_cells = "Fig. 2, VI cells only: AdaptSLAM vs Random (paper: its V+VI average)"
+    assert both[main]["verdict"] == "insufficient data" and both[main]["cells"] == 4
+    assert both[v_cells]["ours"] == pytest.approx(0.70) and both[v_cells]["cells"] == 2
+    assert both[v_cells]["verdict"] == vonly[main]["verdict"] == "reproduced"
+    assert both[vi_cells]["verdict"] == "insufficient data"
+    assert not any("cells only" in k for k in vonly)
