@@ -108,6 +108,12 @@ class SweepCost:
     unpriced: int = 0               # nothing stored at all to go by
     stored: dict[int, int] = field(default_factory=dict)   # trials N -> runs stored of N·rpt
 
+    @property
+    def complete_trials(self) -> int:
+        """Largest N whose N·runs_per_trial runs are all stored."""
+        return max((n for n, k in self.stored.items() if k == n * self.runs_per_trial),
+                   default=0)
+
 
 @dataclass
 class BudgetPlan:
@@ -191,9 +197,11 @@ def describe(plan: BudgetPlan, rev: str | None, samples: int) -> str:
     """The plan as a table and a verdict line (hours)."""
     h = 3600.0
     shown = sorted({1, 3, max(plan.total_s)} | ({plan.n_fit} if plan.n_fit else set()))
-    head = "| sweep | runs/trial | jobs | wall/trial | stored at " + (rev or "HEAD") + \
-        (" (of N)" if plan.n_fit else "") + " | " + " | ".join(f"N={n}" for n in shown) + " |"
-    lines = [head, "|" + "---|" * (5 + len(shown))]
+    at = rev or "HEAD"
+    head = (f"| sweep | runs/trial | jobs | wall/trial | stored at {at} (runs of "
+            f"N={plan.n_fit or 1}) | trials complete at {at} | "
+            + " | ".join(f"N={n}" for n in shown) + " |")
+    lines = [head, "|" + "---|" * (6 + len(shown))]
     for c in plan.sweeps:
         n = plan.n_fit or 1
         note = f" ({c.priced_by_ratio} by ratio)" if c.priced_by_ratio else ""
@@ -201,8 +209,8 @@ def describe(plan: BudgetPlan, rev: str | None, samples: int) -> str:
         cells = " | ".join(f"{c.wall_per_trial_s * k / h:.2f} h" for k in shown)
         lines.append(f"| {c.name} | {c.runs_per_trial} | {c.jobs} | "
                      f"{c.wall_per_trial_s / h:.2f} h{note} | {c.stored[n]}/{c.runs_per_trial * n}"
-                     f" | {cells} |")
-    lines.append("| **all (runs shared by two sweeps once)** | | | | | " +
+                     f" | {c.complete_trials} | {cells} |")
+    lines.append("| **all (runs shared by two sweeps once)** | | | | | | " +
                  " | ".join(f"**{plan.total_s[k] / h:.2f} h**" for k in shown) + " |")
     if plan.n_fit:
         verdict = (f"Largest N for every sweep within {plan.budget_s / h:.1f} h: **{plan.n_fit}**"

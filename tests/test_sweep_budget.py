@@ -82,6 +82,8 @@ def test_plan_matches_brute_force_sum_and_counts_shared_runs_once() -> None:
     assert plan.remaining_s[1] == pytest.approx(brute_1 - fig3_1)
     fig3 = next(c for c in plan.sweeps if c.name == "fig3")
     assert (fig3.runs_per_trial, fig3.stored[1], fig3.stored[2]) == (26, 26, 26)
+    assert fig3.complete_trials == 1
+    assert next(c for c in plan.sweeps if c.name == "fig2").complete_trials == 0
     fig6 = next(c for c in plan.sweeps if c.name == "fig6")
     assert (fig6.jobs, fig6.wall_per_trial_s) == (1, pytest.approx(12 * 100.0))
     small = plan_budget(sweeps, 0.5 * brute_1, model, DURATIONS, set())
