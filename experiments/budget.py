@@ -38,12 +38,14 @@ def sequence_seconds(name: str) -> tuple[float, float]:
         entry = get_entry(name)
     except ValueError:
         entry = get_entry(name.split("-", 1)[0])
-    if entry.shared_copy:
-        path = shared_root() / entry.shared_copy / "mav0" / "cam0" / "data.csv"
-        ns = np.loadtxt(path, delimiter=",", comments="#", usecols=0, dtype=np.int64, ndmin=1)
-    else:
-        path = shared_root() / entry.cam_timestamps
-        ns = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    csv = bool(entry.shared_copy)
+    path = (shared_root() / entry.shared_copy / "mav0" / "cam0" / "data.csv" if csv
+            else shared_root() / entry.cam_timestamps)
+    try:
+        ns = np.loadtxt(path, delimiter="," if csv else None, comments="#", usecols=0,
+                        dtype=np.int64, ndmin=1)
+    except ValueError as e:
+        raise ValueError(f"{path}: not one integer ns timestamp per line ({e})") from None
     if ns.size < 2:
         raise ValueError(f"{path}: fewer than 2 camera timestamps")
     span = float(ns[-1] - ns[0]) * 1e-9

@@ -40,6 +40,19 @@ def test_sequence_seconds_from_the_shared_camera_timestamps() -> None:
         sequence_seconds("V999")
 
 
+def test_malformed_camera_timestamps_name_the_file(tmp_path: Path, monkeypatch) -> None:
+    """A shared root whose V102 timestamps file is corrupt: one error naming that file."""
+    ts = tmp_path / "datasets/imu/euroc/V102_cam_timestamps.txt"
+    ts.parent.mkdir(parents=True)
+    ts.write_text("1403715523912143104\nnot-a-number\n")
+    monkeypatch.setenv("ADAPTSLAM_SHARED", str(tmp_path))
+    with pytest.raises(ValueError, match=r"V102_cam_timestamps\.txt"):
+        sequence_seconds("V102")
+    ts.write_text("1403715523912143104\n")
+    with pytest.raises(ValueError, match="fewer than 2"):
+        sequence_seconds("V102")
+
+
 def test_played_seconds_caps_frames_and_stretches_by_time_scale() -> None:
     fig6 = get_sweep("fig6").expand(trials=1)[0]
     assert played_seconds(fig6, DURATIONS) == pytest.approx(80.0 / 0.25)
