@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from statistics import fmean
 from typing import Any
 
-from experiments.eta import Kind, kind_of, spec_kind
+from experiments.eta import Kind, kind_of, spec_fields, spec_kind
 from experiments.sweeps import RunSpec, Sweep
 
 PAPER_SWEEPS = ("fig2", "fig3", "fig4", "fig5", "fig6", "table1")
@@ -77,7 +77,7 @@ def played_seconds(spec: RunSpec | Mapping[str, Any],
                    durations: Mapping[str, tuple[float, float]]) -> float:
     """Wall seconds the run plays its sequence for: sequence span (a frame cap shortens it)
     over its time scale. `spec`: a RunSpec or a stored spec dict."""
-    d = spec if isinstance(spec, Mapping) else spec.spec_dict() | {"time_scale": spec.time_scale}
+    d = spec if isinstance(spec, Mapping) else spec_fields(spec)
     span, rate = durations[str(d["sequence"])]
     if d.get("max_frames") is not None:
         span = min(span, int(d["max_frames"]) / rate)
@@ -175,14 +175,15 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
         c = SweepCost(sw.name, sj, len(first), 0.0)
         for s in specs:
             secs, how = model.price(s, played_seconds(s, durations))
+            w = (secs or 0.0) / sj
             if s.seed == 0:
-                c.wall_per_trial_s += (secs or 0.0) / sj
+                c.wall_per_trial_s += w
                 c.priced_by_ratio += how == "ratio"
                 c.unpriced += how == "none"
-            runs.setdefault(sw.name, []).append((s.key, s.seed, (secs or 0.0) / sj))
+            runs.setdefault(sw.name, []).append((s.key, s.seed, w))
             if s.key not in seen:
                 seen.add(s.key)
-                per_run[s.key] = ((secs or 0.0) / sj, s.seed)
+                per_run[s.key] = (w, s.seed)
         for n in range(1, max_trials + 1):
             c.stored[n] = sum(1 for s in specs if s.seed < n and s.key in done_keys)
         costs.append(c)

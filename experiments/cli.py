@@ -233,17 +233,16 @@ def _sweep_budget(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"results store {db} does not exist (`adaptslam results "
                                 "import` or run a sweep first)")
     rev = (snapshot.resolve_commit(args.rev) or args.rev) if args.rev else None
-    seqs = {s.sequence for sw in sweeps for s in sw.expand(trials=1)}
+    needed = {s.sequence for sw in sweeps for s in sw.expand(trials=1)}
     with ResultsStore(db) as st:
         stored = stored_walls(st)
-    seqs |= {str(d.get("sequence")) for _, d, _ in stored}
     durations = {}
-    for name in sorted(seqs):
+    for name in sorted(needed | {str(d.get("sequence")) for _, d, _ in stored}):
         try:
             durations[name] = budget.sequence_seconds(name)
         except (ValueError, OSError):
-            if name in {s.sequence for sw in sweeps for s in sw.expand(trials=1)}:
-                raise
+            if name in needed:          # a stored run of an unknown sequence only loses its
+                raise                   # ratio sample; a sweep's own sequence must be priced
     model = budget.fit_wall_model([(d, w) for _, d, w in stored], durations)
     tail = f"-{rev[:12]}" if rev else ""
     done = {rid[:-len(tail)] if tail else rid for rid, _, _ in stored

@@ -43,9 +43,15 @@ def kind_of(spec: Mapping[str, Any]) -> Kind:
             spec.get("max_frames"))
 
 
+def spec_fields(spec: RunSpec) -> dict[str, Any]:
+    """A RunSpec as the dict a stored run carries, with its time scale even when 1 (the
+    spec dict leaves a time scale of 1 out)."""
+    return spec.spec_dict() | {"time_scale": spec.time_scale}
+
+
 def spec_kind(spec: RunSpec) -> Kind:
-    """kind_of a RunSpec (its spec dict leaves out a time scale of 1)."""
-    return kind_of(spec.spec_dict() | {"time_scale": spec.time_scale})
+    """kind_of a RunSpec."""
+    return kind_of(spec_fields(spec))
 
 
 def stored_walls(store: Any) -> list[tuple[str, dict[str, Any], float]]:
