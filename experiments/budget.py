@@ -164,7 +164,6 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
         raise ValueError(f"budget must be > 0 s, got {budget_s}")
     if jobs < 1 or max_trials < 1:
         raise ValueError("jobs and max_trials must be ≥ 1")
-    seen: set[str] = set()
     costs: list[SweepCost] = []
     per_run: dict[str, tuple[float, int]] = {}       # key -> (wall s / jobs, trial)
     runs: dict[str, list[tuple[str, int, float]]] = {}
@@ -181,9 +180,7 @@ def plan_budget(sweeps: Sequence[Sweep], budget_s: float, model: WallModel,
                 c.priced_by_ratio += how == "ratio"
                 c.unpriced += how == "none"
             runs.setdefault(sw.name, []).append((s.key, s.seed, w))
-            if s.key not in seen:
-                seen.add(s.key)
-                per_run[s.key] = (w, s.seed)
+            per_run.setdefault(s.key, (w, s.seed))        # the first sweep prices it
         for n in range(1, max_trials + 1):
             c.stored[n] = sum(1 for s in specs if s.seed < n and s.key in done_keys)
         costs.append(c)
