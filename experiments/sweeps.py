@@ -272,6 +272,28 @@ class Sweep:
                        overrides=self.overrides)
 
 
+# VI-SLAM with the IMU's white-noise densities (gyro, acc) × k: the calibration files' Kalibr
+# densities left our VI less accurate than stereo on every sequence (session 11); filters and
+# smoothers commonly inflate them (VINS-Mono's EuRoC config: gyro 0.004 vs Kalibr's 1.7e-4,
+# acc 0.08 vs 2.0e-3). Pick k on one policy (`--policies orbslam3`), then run the figure at it.
+IMU_NOISE_SCALES: tuple[float, ...] = (3.0, 10.0, 30.0)
+
+
+def _imu_noise_ablation(fig: str, k: float) -> Sweep:
+    """`fig`'s VI cells with run.imu_noise_scale = k (sweep `<fig>-vi-noise<k>`)."""
+    base = {"fig2": ("local", (), "local map bounded, every keyframe uploaded over an "
+                     "unlimited link"),
+            "fig4": ("upload", (Constraint("fraction", 0.5),), "local map = ORB-SLAM3 "
+                     "default; upload policy under upload.kf_fraction=0.5")}[fig]
+    role, cons, notes = base
+    return Sweep(f"{fig}-vi-noise{k:g}", f"Calibration (not in the paper): {fig}'s VI cells "
+                 f"with the IMU white-noise densities × {k:g}", role,  # type: ignore[arg-type]
+                 PAPER_SEQUENCES, (INERTIAL,), ALL_POLICIES, constraints=cons or (UNLIMITED,),
+                 overrides=(f"run.imu_noise_scale={k:g}",),
+                 notes=f"{notes}; gyro/acc noise densities of the calibration × {k:g} "
+                 "(bias random walks unchanged)")
+
+
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig2", "Fig. 2: RMS ATE of 6 local-map policies (V: l_loc=10, l_f=9; VI: 25, 10)",
           "local", PAPER_SEQUENCES, (STEREO, INERTIAL), ALL_POLICIES,
@@ -332,6 +354,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("table1", "Table I: local-map construction + optimisation latency (V102, V-SLAM)",
           "local", ("V102",), (STEREO,), ALL_POLICIES,
           notes="same runs as fig2's V102 stereo cells"),
+    *(_imu_noise_ablation(fig, k) for fig in ("fig2", "fig4") for k in IMU_NOISE_SCALES),
 )}
 
 

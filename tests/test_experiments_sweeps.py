@@ -228,6 +228,22 @@ def test_ablation_overrides_reach_the_config_and_the_key() -> None:
     assert plain.key != spec.key and "overrides" not in plain.spec_dict()
 
 
+def test_imu_noise_ablations_are_the_figures_vi_cells_with_the_scale() -> None:
+    """fig2-vi-noise10 / fig4-vi-noise10 hold exactly fig2's / fig4's VI cells plus one
+    override that reaches run.imu_noise_scale; their keys differ from the figure's runs."""
+    from dataclasses import replace
+
+    for fig in ("fig2", "fig4"):
+        abl = get_sweep(f"{fig}-vi-noise10")
+        assert abl.figure == fig
+        runs = abl.expand(trials=1)
+        base = get_sweep(fig).expand(trials=1, modes=("VI",))
+        assert [replace(r, overrides=(), sweep="") for r in runs] == \
+            [replace(r, sweep="") for r in base]
+        assert all(runner.spec_config(r)["run"]["imu_noise_scale"] == 10.0 for r in runs)
+        assert {r.key for r in runs}.isdisjoint(r.key for r in base)
+
+
 def test_uploaded_fraction_of_flat_and_nested_link_summaries(tmp_path: Path) -> None:
     """A compose run's summary has the uploader's counters at edge_link (flat), an in-process
     run's under edge_link.uploader: both give summary.kf_uploaded_fraction."""
