@@ -129,13 +129,26 @@ def sweep_metric(sweep: Sweep, rows: list[dict[str, Any]]) -> tuple[str, bool]:
     return cl.DEVICE_ATE_METRIC, False
 
 
+def _claim_sides(claim: cl.Claim) -> tuple[tuple[tuple[tuple[str, object], ...], str],
+                                           tuple[tuple[tuple[str, object], ...], str],
+                                           tuple[str, ...]]:
+    """((selection, policy) of group A, of group B, spec fields dropped from the cell key)."""
+    if claim.kind == "increase":
+        return (claim.where, claim.policy), (claim.against, claim.baseline), ("policy", "l_loc")
+    # orbslam3 ignores l_loc (its cells have none): pair it with every l_loc
+    drop = ("policy", "l_loc") if "orbslam3" in (claim.policy, claim.baseline) else ("policy",)
+    return (claim.where, claim.policy), (claim.where, claim.baseline), drop
+
+
 def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None = None
                 ) -> list[tuple[list[float], list[float]]]:
     """(values A, values B) per cell for `claim` from complete rows, on `metric` (default:
     claim_metric)."""
     metric = metric or claim_metric(claim, rows)
-    def vals(select: tuple[tuple[str, object], ...], policy: str, drop: tuple[str, ...]
-             ) -> dict[tuple[Any, ...], list[float]]:
+    (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
+
+    def vals(select: tuple[tuple[str, object], ...], policy: str) -> dict[tuple[Any, ...],
+                                                                          list[float]]:
         g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
         for r in rows:
             s = r["spec"]
@@ -148,14 +161,40 @@ def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None 
                 g[_cell_of(s, drop)].append(float(v))
         return g
 
-    if claim.kind == "increase":
-        drop = ("policy", "l_loc")
-        a, b = vals(claim.where, claim.policy, drop), vals(claim.against, claim.baseline, drop)
-    else:   # orbslam3 ignores l_loc (its cells have none): pair it with every l_loc
-        drop = ("policy", "l_loc") if "orbslam3" in (claim.policy, claim.baseline) \
-            else ("policy",)
-        a, b = vals(claim.where, claim.policy, drop), vals(claim.where, claim.baseline, drop)
+    a, b = vals(sel_a, pol_a), vals(sel_b, pol_b)
     return [(a[k], b[k]) for k in sorted(set(a) & set(b))]
+
+
+def grid_specs(sweep: Sweep, rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The specs (as stored dicts) of one trial of `sweep`'s whole grid: on the sweep's own
+    sequences, or on the stand-ins a section ran (euroc-micro smoke runs) when it ran none of
+    them. A claim is judged only on a section that covers its cells of this grid."""
+    from dataclasses import asdict
+
+    present = {r["spec"].get("sequence") for r in rows}
+    seqs = sweep.sequences if present & set(sweep.sequences) else tuple(sorted(map(str, present)))
+    return [{**asdict(s), "constraint": asdict(s.constraint)}
+            for s in sweep.expand(trials=1, sequences=seqs)]
+
+
+def grid_cells(claim: cl.Claim, specs: Iterable[dict[str, Any]]) -> int:
+    """How many cells `claim` averages over in the grid `specs` (grid_specs)."""
+    (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
+    specs = list(specs)
+
+    def cells(select: tuple[tuple[str, object], ...], policy: str) -> set[tuple[Any, ...]]:
+        return {_cell_of(s, drop) for s in specs if s.get("policy") == policy
+                and all(_field(s, k) == v for k, v in select)}
+
+    return len(cells(sel_a, pol_a) & cells(sel_b, pol_b))
+
+
+def _verdict_text(c: dict[str, Any]) -> str:
+    """The verdict, with the cells judged when a section covers only part of the grid."""
+    n, have = c.get("grid_cells"), c.get("cells", 0)
+    if c["verdict"] == "insufficient data" and n and have < n:
+        return f"insufficient data ({have} of {n} cells)"
+    return str(c["verdict"])
 
 
 def _pct(x: float, kind: str) -> str:
@@ -348,26 +387,35 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
     L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
           "|---|---|---|---|---|---|---|"]
     results = []
+    grid = grid_specs(sweep, rows)
     for c in (c for c in cl.CLAIMS if c.sweep == sweep.figure):
-        if c.breakdown_of and len({_field(r["spec"], c.breakdown_of) for r in rows}) < 2:
+        # a breakdown is shown where the figure's grid spans several values of its field
+        # (Fig. 2's modes), so a section missing one mode says so instead of hiding it
+        if c.breakdown_of and len({_field(s, c.breakdown_of) for s in grid}) < 2:
             continue
         cm = claim_metric(c, rows)
         est = cl.estimate(c.kind, claim_pairs(c, rows, cm))
+        n_grid = grid_cells(c, grid)
         v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
+        have = 0 if est is None else est.cells
+        if have < n_grid and rev != UNPINNED:       # part of the figure: no verdict on it
+            v = "insufficient data"
         results.append({"sweep": sweep.name, "claim": c.text, "paper": c.paper, "verdict": v,
                         "ours": None if est is None else est.value,
                         "ci": None if est is None else (est.lo, est.hi),
-                        "cells": 0 if est is None else est.cells,
+                        "cells": have, "grid_cells": n_grid,
                         "min_trials": 0 if est is None else est.min_trials,
                         "max_frames": max_frames, "code_rev": rev, "metric": cm,
                         "edge": None if edge == sweep.edge else edge})
         text = c.text if cm == c.metric else f"{c.text} (judged on {cm}: fallback)"
+        shown = _verdict_text(results[-1])
         if est is None:
-            L.append(f"| {text} | {_pct(c.paper, c.kind)} | – | – | 0 | 0 | {v} |")
+            L.append(f"| {text} | {_pct(c.paper, c.kind)} | – | – | 0 of {n_grid} | 0 | "
+                     f"{shown} |")
         else:
             L.append(f"| {text} | {_pct(c.paper, c.kind)} | {_pct(est.value, c.kind)} | "
-                     f"[{_pct(est.lo, c.kind)}, {_pct(est.hi, c.kind)}] | {est.cells} | "
-                     f"{est.min_trials} | **{v}** |")
+                     f"[{_pct(est.lo, c.kind)}, {_pct(est.hi, c.kind)}] | {est.cells} of "
+                     f"{n_grid} | {est.min_trials} | **{shown}** |")
     failed = [r for r in rows if r["status"] != "complete"]
     if failed:
         L += ["", f"### Failed runs ({len(failed)})", ""]
@@ -487,7 +535,7 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
                 (x.fallback for x in cl.CLAIMS if x.text == c["claim"]), None):
             on = " [device ATE: fallback]"
         L.append(f"| {c['sweep']}{mf} | {c['claim']}{on} | {_pct(c['paper'], kind)} | {ours} | "
-                 f"{c['verdict']} |")
+                 f"{_verdict_text(c)} |")
     L += ["", "## Sequences used", ""]
     L += [f"- {n}: {k}" for n, k in sequence_kinds(used_seqs).items()] or ["- none yet"]
     L += ["", *body]

@@ -17,13 +17,10 @@ ATE = {"adaptslam": 0.30, "random": 1.00, "drop_oldest": 0.10, "orbbuf": 0.35}
 
 
 def _fill(db: Path, jitter: float = 0.0) -> None:
-    specs = get_sweep("fig2").expand(trials=3, sequences=("V101", "V102"),
-                                     policies=tuple(ATE))
+    specs = get_sweep("fig2").expand(trials=3, policies=tuple(ATE))   # the whole grid
     rng = np.random.default_rng(1)
     with ResultsStore(db) as st:
         for s in specs:
-            if s.mode != "stereo":
-                continue
             rid = st.add_run({**store_meta(s), "status": "complete", "seconds": 12.0,
                               "code_rev": "abc1234"})
             v = ATE[s.policy] * (1 + jitter * rng.standard_normal())
@@ -45,7 +42,7 @@ def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     by = {c["claim"]: c for c in res["claims"] if c.get("code_rev") == "abc1234"}
     r = by["Fig. 2: AdaptSLAM vs Random, RMS ATE, avg over sequences (V+VI)"]
     assert r["ours"] == pytest.approx(0.70) and r["verdict"] == "reproduced"
-    assert r["cells"] == 2 and r["min_trials"] == 3
+    assert r["cells"] == r["grid_cells"] == 10 and r["min_trials"] == 3
     d = by["Fig. 2: AdaptSLAM vs DropOldest"]
     assert d["ours"] == pytest.approx(1 - 0.3 / 0.1) and d["verdict"] == "not reproduced"
     o = by["Fig. 2: AdaptSLAM vs ORBBuf"]          # +14% vs paper 42% ± 50% = [21%, 63%]
@@ -58,8 +55,8 @@ def test_verdicts_follow_the_stated_rule(tmp_path: Path) -> None:
     assert "tracking lost" in md and "not run" in md
     assert "V101: not available here" in md or "V101: real" in md or "V101: render" in md
     pngs = sorted(p.name for p in (tmp_path / "paper" / "img").iterdir())
-    assert pngs == ["fig2_abc1234_V101-V.png", "fig2_abc1234_V102-V.png",
-                    "fig2_fff9999_V101-V.png"]
+    assert pngs == sorted([*(f"fig2_abc1234_{q}-{m}.png" for q in get_sweep("fig2").sequences
+                             for m in ("V", "VI")), "fig2_fff9999_V101-V.png"])
     assert "Code revision of these runs: `fff9999`" in md
 
 
@@ -235,30 +232,45 @@ def test_an_ablation_is_judged_on_its_figures_claims(tmp_path: Path) -> None:
     assert "fig6-paced_a1b2c3d_ate_vs_trace.png" in md
 
 
-def test_fig2_per_mode_breakdown_only_when_a_section_has_both_modes(tmp_path: Path) -> None:
+def test_fig2_per_mode_breakdown_and_partial_grids(tmp_path: Path) -> None:
     """With V at 3 trials and VI at 1, the V+VI claim is 'insufficient data'; the V-only
-    breakdown is judged on the V cells (same statistic as a V-only section), the VI one is
-    insufficient. A V-only section shows no breakdown (it would repeat its claims)."""
+    breakdown is judged on the V cells, the VI one is insufficient. A section without VI
+    covers half of Fig. 2's grid: no verdict on the V+VI claim ('5 of 10 cells'), the V
+    breakdown is judged. A section holding only Fig. 3's V102 l_loc=10 runs (fig2's V102 V
+    cell) is '1 of 10 cells', however many trials it has."""
     ate = {("stereo", "adaptslam"): 0.30, ("stereo", "random"): 1.00,
            ("stereo-inertial", "adaptslam"): 0.5, ("stereo-inertial", "random"): 0.6}
     db = tmp_path / "r.sqlite"
     with ResultsStore(db) as st:
-        for s in get_sweep("fig2").expand(trials=3, sequences=("V101", "V102"),
-                                          policies=("adaptslam", "random")):
+        for s in get_sweep("fig2").expand(trials=3, policies=("adaptslam", "random")):
             if s.mode == "stereo-inertial" and s.seed > 0:
                 continue
             for rev in ("both", *(("vonly",) if s.mode == "stereo" else ())):
                 rid = st.add_run({**store_meta(s), "run_id": f"{s.key}-{rev}",
                                   "status": "complete", "code_rev": rev})
                 st.add_metrics(rid, {"ate_rmse": (ate[(s.mode, s.policy)], "m")})
+        for s in get_sweep("fig3").expand(trials=3, policies=("adaptslam", "random")):
+            if s.l_loc == 10:
+                rid = st.add_run({**store_meta(s, "fig3"), "status": "complete",
+                                  "code_rev": "fig3only"})
+                st.add_metrics(rid, {"ate_rmse": (ate[(s.mode, s.policy)], "m")})
     res = write_paper_report(db, tmp_path / "paper", sweeps=["fig2"])
-    both = {c["claim"]: c for c in res["claims"] if c["code_rev"] == "both"}
-    vonly = {c["claim"]: c for c in res["claims"] if c["code_rev"] == "vonly"}
+    both, vonly, f3 = ({c["claim"]: c for c in res["claims"] if c["code_rev"] == rev}
+                       for rev in ("both", "vonly", "fig3only"))
     main = "Fig. 2: AdaptSLAM vs Random, RMS ATE, avg over sequences (V+VI)"
     v_cells = "Fig. 2, V cells only: AdaptSLAM vs Random (paper: its V+VI average)"
     vi_cells = "Fig. 2, VI cells only: AdaptSLAM vs Random (paper: its V+VI average)"
-    assert both[main]["verdict"] == "insufficient data" and both[main]["cells"] == 4
-    assert both[v_cells]["ours"] == pytest.approx(0.70) and both[v_cells]["cells"] == 2
-    assert both[v_cells]["verdict"] == vonly[main]["verdict"] == "reproduced"
+    assert both[main]["verdict"] == "insufficient data" and both[main]["cells"] == 10
+    assert both[v_cells]["ours"] == pytest.approx(0.70) and both[v_cells]["cells"] == 5
+    assert both[v_cells]["verdict"] == vonly[v_cells]["verdict"] == "reproduced"
     assert both[vi_cells]["verdict"] == "insufficient data"
-    assert not any("cells only" in k for k in vonly)
+    assert vonly[main]["verdict"] == "insufficient data" and vonly[main]["ours"] == \
+        pytest.approx(0.70)
+    assert (vonly[main]["cells"], vonly[main]["grid_cells"]) == (5, 10)
+    assert (vonly[vi_cells]["cells"], vonly[vi_cells]["grid_cells"]) == (0, 5)
+    assert f3[main]["verdict"] == f3[v_cells]["verdict"] == "insufficient data"
+    assert (f3[main]["cells"], f3[main]["grid_cells"], f3[main]["min_trials"]) == (1, 10, 3)
+    md = Path(res["report"]).read_text()
+    assert "insufficient data (5 of 10 cells)" in md and "insufficient data (1 of 10 cells)" in md
+
+
