@@ -1,4 +1,5 @@
-"""`adaptslam sequences list|info|download|render` (heavy imports stay inside handlers)."""
+"""`adaptslam sequences list|info|download|render|imu-check` (heavy imports stay inside
+handlers)."""
 
 from __future__ import annotations
 
@@ -48,6 +49,19 @@ def register(subparsers: Any) -> None:
     pd.add_argument("--keep-archive", action="store_true", help="keep the archive after extraction")
     pd.add_argument("--url", default=None, help="mirror URL serving the same archive")
     pd.set_defaults(func=_download)
+
+    pc = sub.add_parser("imu-check", help="how far the real IMU disagrees with the ground truth",
+                        description="For each sequence: the accelerometer integrated twice over "
+                        "windows of T s (GT attitude, constant bias, start velocity fitted) vs the "
+                        "GT displacement, and the gyro integrated over T vs the GT rotation, each "
+                        "against what the calibration's white-noise densities predict. The ratio "
+                        "is how much a VI estimator on renders (which follow the GT exactly) "
+                        "should inflate the densities (run.imu_noise_scale). Reads the IMU and GT "
+                        "of the sequence load_sequence finds (a download or a render).")
+    pc.add_argument("names", nargs="+", metavar="NAME", help="e.g. V101 V102 V103 room1 room6")
+    pc.add_argument("--windows", type=float, nargs="+", default=None, metavar="T",
+                    help="window lengths, s (default 0.3 0.5 1.0: keyframe intervals)")
+    pc.set_defaults(func=_imu_check)
 
     pr = sub.add_parser("render", help="render a stereo sequence along the real trajectory",
                         description="Render stereo images at the real camera timestamps along the "
@@ -131,4 +145,34 @@ def _render(args: argparse.Namespace) -> int:
         progress=not args.no_progress, profile=args.profile,
     )
     print(summary["line"])
+    return 0
+
+
+def _imu_check(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from sequences.imu_check import WINDOWS_S, check_imu, format_check
+    from sequences.loader import load_sequence
+    from sequences.trajectory import quat_to_rotmat
+
+    windows = tuple(args.windows) if args.windows else WINDOWS_S
+    if any(not (w > 0) for w in windows):
+        raise ValueError(f"--windows must be > 0 s, got {list(windows)}")
+    acc_x, gyro_x = [], []
+    for name in args.names:
+        seq = load_sequence(name)
+        gt = seq.groundtruth
+        if gt is None:
+            raise ValueError(f"sequence {name}: no ground truth to check the IMU against")
+        n = seq.calib.imu
+        c = check_imu(name, gt.t_ns, gt.p, quat_to_rotmat(gt.q_wxyz), seq.imu_t_ns,
+                      seq.imu_gyro, seq.imu_acc, n.gyro_noise, n.acc_noise, windows)
+        print("\n".join(format_check(c)) + "\n", flush=True)
+        acc_x += [w.acc_ratio for w in c.windows]
+        gyro_x += [w.gyro_ratio for w in c.windows]
+    print(f"over {len(args.names)} sequence(s) and windows {list(windows)} s: the IMU disagrees "
+          f"with the ground truth {np.min(acc_x):.1f}–{np.max(acc_x):.1f}× (median "
+          f"{np.median(acc_x):.1f}×) more than the accelerometer density predicts, "
+          f"{np.min(gyro_x):.1f}–{np.max(gyro_x):.1f}× (median {np.median(gyro_x):.1f}×) for "
+          "the gyro")
     return 0
