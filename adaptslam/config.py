@@ -54,6 +54,8 @@ class SelectionConfig:
     reuse: Literal["exact", "approx", "off"] = "exact"   # Alg. 3 variant
     bruteforce_max_combinations: int = 2_000_000
     bruteforce_restrict: bool = True   # Problem 1 over the candidates nearest k within the cap
+    # Problem 2: subsets per upload window; above it the candidates nearest the map (restrict)
+    bruteforce_upload_max_subsets: int = 4096
     # K_loc candidates: "covisible" = k's pose-graph neighbours (ORB-SLAM3's local window, the
     # authors' code), anchors = K_g,user minus those; "all" = K \ K_g,user (see LocalMapper)
     local_candidates: str = "covisible"
@@ -168,6 +170,8 @@ def _check_ranges(cfg: Config) -> None:
         (s.l_f_inertial >= 0, "selection.l_f_inertial must be ≥ 0"),
         (s.reuse in ("exact", "approx", "off"), "selection.reuse must be exact|approx|off"),
         (s.bruteforce_max_combinations >= 1, "selection.bruteforce_max_combinations must be ≥ 1"),
+        (s.bruteforce_upload_max_subsets >= 2,
+         "selection.bruteforce_upload_max_subsets must be ≥ 2"),
         (s.local_candidates in ("covisible", "all"),
          "selection.local_candidates must be 'covisible' or 'all'"),
         (0 < lk.share <= 1, "link.share must be in (0, 1]"),

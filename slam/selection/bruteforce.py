@@ -11,7 +11,9 @@ to K_loc ∪ {k} raises log det and a smaller connected set can always be extend
 the ORB-SLAM3 covisible fixed rule (base.py).
 
 Upload (Problem 2): every subset of the reachable candidates (see adaptslam.upload_problem),
-the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins.
+the feasible one (Σ sizes ≤ budget) with the largest log det Ĩ_glob wins; above
+`cfg.bruteforce_upload_max_subsets` subsets the search covers the candidates nearest the map
+(bruteforce_upload.py; with `bruteforce_restrict = False` it refuses above the cap below).
 
 Problem 1 searches the keyframes nearest k (candidates and anchors; hop distance in the pose
 graph, then edge weight to k, then newest): the largest such set whose combination count
@@ -50,6 +52,7 @@ from slam.selection.base import (
     validate_local,
     validate_upload,
 )
+from slam.selection.bruteforce_upload import exhaustive_upload, nearest_to_map
 from slam.uncertainty import PoseGraph
 
 CHUNK = 4096
@@ -123,6 +126,8 @@ class Policy:
         # Problem 1: search the candidates nearest k, as many as the cap allows (False:
         # the whole component or refuse)
         self.restrict = bool(getattr(cfg, "bruteforce_restrict", True))
+        # Problem 2: subsets searched per window (restrict: the candidates nearest the map)
+        self.max_upload_subsets = int(getattr(cfg, "bruteforce_upload_max_subsets", 4096))
 
     def _check(self, count: int, what: str) -> None:
         if count > self.max_combinations:
@@ -239,26 +244,14 @@ class Policy:
 
     def _upload_segment(self, graph: PoseGraph, cands: list[int], edge: list[int],
                         sizes: Mapping[int, int], budget: float) -> list[int]:
-        """Problem 2 exactly on one map segment."""
+        """Problem 2 exactly on one map segment (bruteforce_upload.py; restricted to the
+        candidates nearest the map above `max_upload_subsets`)."""
         gauge, prefix, base, pool, room = upload_problem(graph, cands, edge, sizes, budget)
         if gauge is None or not pool:
             return prefix
-        self._check(2 ** len(pool), f"Problem 2 (2^{len(pool)} subsets)")
-        universe = base + pool
-        W = graph.weight_matrix(universe)
-        wa = graph.weight_to_set(universe, [gauge])
-        cost = np.array([float(sizes[c]) for c in pool])
-        nb = len(base)
-        best_ld, best = -np.inf, ()
-        for r in range(len(pool) + 1):
-            for block in _chunks(itertools.combinations(range(len(pool)), r), r, nb + r):
-                feas = cost[block].sum(axis=1) <= room + 1e-9 if r else np.ones(1, bool)
-                block = block[feas]
-                if not len(block):
-                    continue
-                idx = np.hstack([np.tile(np.arange(nb), (len(block), 1)), block + nb])
-                lds = batch_logdet(W, wa, idx)
-                i = int(np.argmax(lds))
-                if lds[i] > best_ld:
-                    best_ld, best = float(lds[i]), tuple(block[i])
-        return prefix + [pool[i] for i in best]
+        if not self.restrict:                   # the whole pool or refuse
+            self._check(2 ** len(pool), f"Problem 2 (2^{len(pool)} subsets)")
+        elif 2 ** len(pool) > self.max_upload_subsets:
+            m = max(1, int(math.log2(self.max_upload_subsets)))
+            pool = nearest_to_map(graph, [gauge, *base], pool)[:m]
+        return prefix + exhaustive_upload(graph, gauge, base, pool, sizes, room)
