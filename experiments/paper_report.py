@@ -393,9 +393,11 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
         # (Fig. 2's modes), so a section missing one mode says so instead of hiding it
         if c.breakdown_of and len({_field(s, c.breakdown_of) for s in grid}) < 2:
             continue
+        n_grid = grid_cells(c, grid)
+        if n_grid == 0 and sweep.name != sweep.figure:
+            continue        # an ablation without the claim's cells (fig4-vi-noise: no V)
         cm = claim_metric(c, rows)
         est = cl.estimate(c.kind, claim_pairs(c, rows, cm))
-        n_grid = grid_cells(c, grid)
         v = cl.verdict(c.kind, c.paper, est) if rev != UNPINNED else "not judged (unpinned code)"
         have = 0 if est is None else est.cells
         if have < n_grid and rev != UNPINNED:       # part of the figure: no verdict on it

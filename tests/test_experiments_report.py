@@ -274,3 +274,19 @@ def test_fig2_per_mode_breakdown_and_partial_grids(tmp_path: Path) -> None:
     assert "insufficient data (5 of 10 cells)" in md and "insufficient data (1 of 10 cells)" in md
 
 
+
+
+def test_an_ablation_is_judged_only_on_the_claims_its_grid_holds(tmp_path: Path) -> None:
+    """fig4-vi-noise30 holds Fig. 4's VI cells: Fig. 4b is judged (all 5 cells), Fig. 4a
+    (V-SLAM) does not apply and is not listed."""
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as st:
+        for s in get_sweep("fig4-vi-noise30").expand(trials=2, policies=("adaptslam", "orbbuf")):
+            rid = st.add_run({**store_meta(s, "fig4-vi-noise30"), "status": "complete",
+                              "code_rev": "abc1234"})
+            v = 0.05 if s.policy == "adaptslam" else 0.1
+            st.add_metrics(rid, {"global_map_ate_rmse": (v * (1 + 0.01 * s.seed), "m")})
+    res = write_paper_report(db, tmp_path / "p", sweeps=["fig4-vi-noise30"])
+    (c,) = res["claims"]
+    assert c["claim"].startswith("Fig. 4b") and (c["cells"], c["grid_cells"]) == (5, 5)
+    assert abs(c["ours"] - 0.5) < 0.01 and c["verdict"] != "insufficient data"
