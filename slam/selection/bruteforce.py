@@ -52,7 +52,7 @@ from slam.selection.base import (
     validate_local,
     validate_upload,
 )
-from slam.selection.bruteforce_upload import exhaustive_upload, nearest_to_map
+from slam.selection.bruteforce_upload import exhaustive_upload, hop_distances, nearest_to_map
 from slam.uncertainty import PoseGraph
 
 CHUNK = 4096
@@ -100,16 +100,7 @@ def nearest_first(graph: PoseGraph, new_kf: int, comp: Sequence[int],
     """comp ordered by hop distance from new_kf in the graph induced on comp ∪ pool ∪
     {new_kf}, then by larger edge weight to new_kf, then newest first."""
     allowed = set(comp) | set(pool) | {new_kf}
-    hops = {new_kf: 0}
-    frontier = [new_kf]
-    while frontier:
-        nxt = []
-        for a in frontier:
-            for b in graph.neighbors(a):
-                if b in allowed and b not in hops:
-                    hops[b] = hops[a] + 1
-                    nxt.append(b)
-        frontier = nxt
+    hops = hop_distances(graph, [new_kf], allowed)
     w_k = graph.neighbors(new_kf)
     return sorted(comp, key=lambda c: (hops.get(c, len(allowed)), -w_k.get(c, 0.0),
                                        -graph.order(c)))

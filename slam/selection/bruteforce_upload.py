@@ -30,13 +30,11 @@ from slam.uncertainty import PoseGraph
 CHUNK_ENTRIES = 2_000_000           # matrix entries per batch of subsets
 
 
-def nearest_to_map(graph: PoseGraph, map_ids: Sequence[int], pool: Sequence[int]) -> list[int]:
-    """`pool` ordered by hop distance from `map_ids` in the graph on map ∪ pool, then by
-    larger total edge weight to the map, then oldest first."""
-    allowed = set(map_ids) | set(pool)
-    on_map = set(map_ids)
-    hops = dict.fromkeys(map_ids, 0)
-    frontier = list(map_ids)
+def hop_distances(graph: PoseGraph, sources: Sequence[int], allowed: set[int]
+                  ) -> dict[int, int]:
+    """Breadth-first hop distance from `sources` in the graph induced on `allowed`."""
+    hops = dict.fromkeys(sources, 0)
+    frontier = list(sources)
     while frontier:
         nxt = []
         for a in frontier:
@@ -45,6 +43,15 @@ def nearest_to_map(graph: PoseGraph, map_ids: Sequence[int], pool: Sequence[int]
                     hops[b] = hops[a] + 1
                     nxt.append(b)
         frontier = nxt
+    return hops
+
+
+def nearest_to_map(graph: PoseGraph, map_ids: Sequence[int], pool: Sequence[int]) -> list[int]:
+    """`pool` ordered by hop distance from `map_ids` in the graph on map ∪ pool, then by
+    larger total edge weight to the map, then oldest first."""
+    allowed = set(map_ids) | set(pool)
+    on_map = set(map_ids)
+    hops = hop_distances(graph, map_ids, allowed)
     w_map = {c: sum(w for b, w in graph.neighbors(c).items() if b in on_map) for c in pool}
     return sorted(pool, key=lambda c: (hops.get(c, len(allowed)), -w_map[c], graph.order(c)))
 
