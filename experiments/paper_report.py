@@ -70,6 +70,13 @@ def _sig(spec: dict[str, Any]) -> tuple[Any, ...]:
     return (*(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence"), extra)
 
 
+def _stored_spec(spec: Any) -> dict[str, Any]:
+    """A RunSpec as the nested dict a stored run's spec is compared with."""
+    from dataclasses import asdict
+
+    return {**asdict(spec), "constraint": asdict(spec.constraint)}
+
+
 def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
                ) -> dict[tuple[Any, Any, str], list[dict]]:
     """Rows belonging to `sweep`, keyed by variant (max_frames, edge, code revision: runs of
@@ -77,10 +84,7 @@ def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
     one of the sweep's cells in everything but the sequence, and the sequence is one of the
     sweep's or a stand-in outside every sweep's set (e.g. euroc-micro via --sequences; not
     fig2-degraded's render, whose cells are fig2's)."""
-    from dataclasses import asdict
-
-    cells = {_sig({**asdict(s), "constraint": asdict(s.constraint)})
-             for s in sweep.expand(trials=1)}
+    cells = {_sig(_stored_spec(s)) for s in sweep.expand(trials=1)}
     named = {*PAPER_SEQUENCES, *(q for sw in SWEEPS.values() for q in sw.sequences)}
     out: dict[tuple[Any, Any, str], list[dict]] = defaultdict(list)
     for r in rows:
@@ -169,12 +173,9 @@ def grid_specs(sweep: Sweep, rows: Iterable[dict[str, Any]]) -> list[dict[str, A
     """The specs (as stored dicts) of one trial of `sweep`'s whole grid: on the sweep's own
     sequences, or on the stand-ins a section ran (euroc-micro smoke runs) when it ran none of
     them. A claim is judged only on a section that covers its cells of this grid."""
-    from dataclasses import asdict
-
     present = {r["spec"].get("sequence") for r in rows}
     seqs = sweep.sequences if present & set(sweep.sequences) else tuple(sorted(map(str, present)))
-    return [{**asdict(s), "constraint": asdict(s.constraint)}
-            for s in sweep.expand(trials=1, sequences=seqs)]
+    return [_stored_spec(s) for s in sweep.expand(trials=1, sequences=seqs)]
 
 
 def grid_cells(claim: cl.Claim, specs: Iterable[dict[str, Any]]) -> int:

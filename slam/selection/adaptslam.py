@@ -36,7 +36,7 @@ from slam.selection.base import (
     validate_upload,
 )
 from slam.selection.greedy import grow, lazy_greedy_anchors
-from slam.selection.reuse import logdet_or_ninf, reduced_from_weights
+from slam.selection.reuse import boundary_schur, logdet_or_ninf, reduced_from_weights
 from slam.uncertainty import PoseGraph
 
 FIXED_RULE_PROBLEM4 = "problem4-lazy-greedy"
@@ -144,11 +144,7 @@ def budgeted_upload(graph: PoseGraph, cands: list[int], edge: list[int],
     if mode != "off" and nb > SCHUR_MIN_BASE and not touch.all():
         # exact reduction: candidates only see the boundary of the map, so the interior is
         # eliminated once (Schur complement); gains and the argmax are unchanged
-        A = reduced_from_weights(W, wa, np.arange(nb))
-        inner, bnd = np.flatnonzero(~touch), np.flatnonzero(touch)
-        Aii = A[np.ix_(inner, inner)]
-        Aib = A[np.ix_(inner, bnd)]
-        S = A[np.ix_(bnd, bnd)] - Aib.T @ np.linalg.solve(Aii, Aib)
+        bnd, S, Aii = boundary_schur(W, wa, touch)
         keep = np.concatenate([bnd, np.arange(nb, len(universe))])
         universe = [universe[i] for i in keep]
         W, wa = W[np.ix_(keep, keep)], wa[keep]

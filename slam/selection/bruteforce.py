@@ -32,10 +32,9 @@ compiled (bruteforce_kernel.bf_joint_block) when numba is importable, in the sam
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -52,10 +51,14 @@ from slam.selection.base import (
     validate_local,
     validate_upload,
 )
-from slam.selection.bruteforce_upload import exhaustive_upload, hop_distances, nearest_to_map
+from slam.selection.bruteforce_upload import (
+    combination_blocks,
+    exhaustive_upload,
+    hop_distances,
+    nearest_to_map,
+)
+from slam.selection.reuse import logdets_or_ninf
 from slam.uncertainty import PoseGraph
-
-CHUNK = 4096
 
 
 class TooManyCombinationsError(ValueError):
@@ -73,26 +76,7 @@ def batch_logdet(W: np.ndarray, wa: np.ndarray, idx: np.ndarray,
     M = -Wb
     d = np.arange(n)
     M[:, d, d] = Wb.sum(axis=2) + wa[idx] + (0.0 if extra_diag is None else extra_diag)
-    out = np.full(N, -np.inf)
-    try:
-        L = np.linalg.cholesky(M)
-        return 2.0 * np.log(L[:, d, d]).sum(axis=1)
-    except np.linalg.LinAlgError:
-        for i in range(N):       # some are singular: do them one by one
-            with contextlib.suppress(np.linalg.LinAlgError):
-                out[i] = 2.0 * np.log(np.diagonal(np.linalg.cholesky(M[i]))).sum()
-    return out
-
-
-def _chunks(it: Iterator[tuple[int, ...]], n: int, dim: int | None = None
-            ) -> Iterator[np.ndarray]:
-    """Blocks of combinations as (b, n) arrays; b keeps b·dim² matrix entries ≤ ~2M."""
-    size = CHUNK if dim is None else max(16, min(CHUNK, 2_000_000 // max(1, dim * dim)))
-    while True:
-        block = list(itertools.islice(it, size))
-        if not block:
-            return
-        yield np.array(block, dtype=int).reshape(len(block), n)
+    return logdets_or_ninf(M)
 
 
 def nearest_first(graph: PoseGraph, new_kf: int, comp: Sequence[int],
@@ -173,7 +157,7 @@ class Policy:
             adj_mask = Wfr > 0
             exact = 0
             for r in sizes:
-                for block in _chunks(itertools.combinations(range(len(comp)), r), r):
+                for block in combination_blocks(itertools.combinations(range(len(comp)), r), r):
                     na = adj_mask[block].any(axis=1).sum(axis=1) if r else np.zeros(1, int)
                     exact += sum(math.comb(int(a), min(l_f, int(a))) for a in na.tolist())
                     if exact > self.max_combinations:
@@ -186,7 +170,7 @@ class Policy:
         best_ld, best_loc, best_fix = -np.inf, (), ()
         count = 0
         blocks = (b for r in sizes
-                  for b in _chunks(itertools.combinations(range(len(comp)), r), r))
+                  for b in combination_blocks(itertools.combinations(range(len(comp)), r), r))
         for block in blocks:
             if not joint:
                 lds = batch_logdet(W, wa, block)

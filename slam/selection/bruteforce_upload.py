@@ -17,17 +17,17 @@ On-edge keyframes that touch no searched candidate are eliminated once by a Schu
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from slam.selection.reuse import reduced_from_weights
+from slam.selection.reuse import boundary_schur, logdets_or_ninf
 from slam.uncertainty import PoseGraph
 
-CHUNK_ENTRIES = 2_000_000           # matrix entries per batch of subsets
+CHUNK = 4096                        # combinations per block at most
+CHUNK_ENTRIES = 2_000_000           # matrix entries per block of subsets
 
 
 def hop_distances(graph: PoseGraph, sources: Sequence[int], allowed: set[int]
@@ -56,20 +56,15 @@ def nearest_to_map(graph: PoseGraph, map_ids: Sequence[int], pool: Sequence[int]
     return sorted(pool, key=lambda c: (hops.get(c, len(allowed)), -w_map[c], graph.order(c)))
 
 
-def _logdets(M: np.ndarray) -> np.ndarray:
-    """Cholesky log det of a stack (N, n, n); −inf where not positive definite."""
-    N, n = M.shape[0], M.shape[1]
-    if n == 0:
-        return np.zeros(N)
-    d = np.arange(n)
-    try:
-        return 2.0 * np.log(np.linalg.cholesky(M)[:, d, d]).sum(axis=1)
-    except np.linalg.LinAlgError:
-        out = np.full(N, -np.inf)
-        for i in range(N):
-            with contextlib.suppress(np.linalg.LinAlgError):
-                out[i] = 2.0 * np.log(np.diagonal(np.linalg.cholesky(M[i]))).sum()
-        return out
+def combination_blocks(it: Iterator[tuple[int, ...]], n: int, dim: int | None = None
+                       ) -> Iterator[np.ndarray]:
+    """Blocks of combinations as (b, n) arrays; b keeps b·dim² matrix entries ≤ ~2M."""
+    size = CHUNK if dim is None else max(16, min(CHUNK, CHUNK_ENTRIES // max(1, dim * dim)))
+    while True:
+        block = list(itertools.islice(it, size))
+        if not block:
+            return
+        yield np.array(block, dtype=int).reshape(len(block), n)
 
 
 def subset_logdets(S: np.ndarray, Wbp: np.ndarray, Wpp: np.ndarray, wap: np.ndarray,
@@ -90,7 +85,7 @@ def subset_logdets(S: np.ndarray, Wbp: np.ndarray, Wpp: np.ndarray, wap: np.ndar
         M[:, nb:, :nb] = -np.transpose(Wbt, (0, 2, 1))
         M[:, nb:, nb:] = -Wtt
         M[:, nb + e, nb + e] = Wtt.sum(axis=2) + Wbt.sum(axis=1) + wap[block]
-    return _logdets(M)
+    return logdets_or_ninf(M)
 
 
 def exhaustive_upload(graph: PoseGraph, gauge: int, base: list[int], pool: list[int],
@@ -101,22 +96,13 @@ def exhaustive_upload(graph: PoseGraph, gauge: int, base: list[int], pool: list[
     W = graph.weight_matrix(universe)
     wa = graph.weight_to_set(universe, [gauge])
     nb, p = len(base), len(pool)
-    A = reduced_from_weights(W, wa, np.arange(nb))
-    touch = (W[:nb, nb:] > 0).any(axis=1)
-    bnd, inner = np.flatnonzero(touch), np.flatnonzero(~touch)
-    S = A[np.ix_(bnd, bnd)]
-    if inner.size:
-        Aib = A[np.ix_(inner, bnd)]
-        S = S - Aib.T @ np.linalg.solve(A[np.ix_(inner, inner)], Aib)
+    bnd, S, _ = boundary_schur(W, wa, (W[:nb, nb:] > 0).any(axis=1))
     Wbp = W[np.ix_(bnd, nb + np.arange(p))]
     Wpp, wap = W[nb:, nb:], wa[nb:]
     cost = np.array([float(sizes[c]) for c in pool])
     best_ld, best = -math.inf, np.zeros(0, int)
     for r in range(p + 1):
-        per = max(16, CHUNK_ENTRIES // max(1, (bnd.size + r) ** 2))
-        it = itertools.combinations(range(p), r)
-        while block_list := list(itertools.islice(it, per)):
-            block = np.array(block_list, dtype=int).reshape(len(block_list), r)
+        for block in combination_blocks(itertools.combinations(range(p), r), r, bnd.size + r):
             block = block[cost[block].sum(axis=1) <= room + 1e-9]
             if not len(block):
                 continue

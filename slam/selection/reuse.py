@@ -28,6 +28,8 @@ reference and the benchmark's baseline).
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 _TRIL_CACHE: dict[int, np.ndarray] = {}
@@ -150,6 +152,38 @@ def logdet_or_ninf(M: np.ndarray) -> float:
     except np.linalg.LinAlgError:
         return -np.inf
     return 2.0 * float(np.log(np.diagonal(L)).sum())
+
+
+def logdets_or_ninf(M: np.ndarray) -> np.ndarray:
+    """Cholesky log det of a stack (N, n, n); −inf where not positive definite, 0 if n = 0."""
+    N, n = M.shape[0], M.shape[1]
+    if n == 0:
+        return np.zeros(N)
+    d = np.arange(n)
+    try:
+        return 2.0 * np.log(np.linalg.cholesky(M)[:, d, d]).sum(axis=1)
+    except np.linalg.LinAlgError:
+        out = np.full(N, -np.inf)
+        for i in range(N):       # some are singular: do them one by one
+            with contextlib.suppress(np.linalg.LinAlgError):
+                out[i] = 2.0 * np.log(np.diagonal(np.linalg.cholesky(M[i]))).sum()
+        return out
+
+
+def boundary_schur(W: np.ndarray, wa: np.ndarray, touch: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A map of len(touch) keyframes (universe indices 0..nb-1) whose members touching a
+    candidate are `touch`: (boundary indices, Schur complement of Ĩ_map's interior onto the
+    boundary, the interior block Ĩ_ii). Exact while candidates see only the boundary:
+    log det Ĩ(map ∪ T) = log det Ĩ_ii + log det(S + T's terms)."""
+    A = reduced_from_weights(W, wa, np.arange(touch.size))
+    inner, bnd = np.flatnonzero(~touch), np.flatnonzero(touch)
+    Aii = A[np.ix_(inner, inner)]
+    S = A[np.ix_(bnd, bnd)]
+    if inner.size:
+        Aib = A[np.ix_(inner, bnd)]
+        S = S - Aib.T @ np.linalg.solve(Aii, Aib)
+    return bnd, S, Aii
 
 
 def direct_gains(W: np.ndarray, wa: np.ndarray, frees: list[np.ndarray], logdets: list[float],
