@@ -153,7 +153,6 @@ def _imu_check(args: argparse.Namespace) -> int:
 
     from sequences.imu_check import WINDOWS_S, check_imu, format_check
     from sequences.loader import load_sequence
-    from sequences.trajectory import quat_to_rotmat
 
     windows = tuple(args.windows) if args.windows else WINDOWS_S
     if any(not (w > 0) for w in windows):
@@ -165,8 +164,8 @@ def _imu_check(args: argparse.Namespace) -> int:
         if gt is None:
             raise ValueError(f"sequence {name}: no ground truth to check the IMU against")
         n = seq.calib.imu
-        c = check_imu(name, gt.t_ns, gt.p, quat_to_rotmat(gt.q_wxyz), seq.imu_t_ns,
-                      seq.imu_gyro, seq.imu_acc, n.gyro_noise, n.acc_noise, windows)
+        c = check_imu(name, gt, seq.imu_t_ns, seq.imu_gyro, seq.imu_acc, n.gyro_noise,
+                      n.acc_noise, windows)
         print("\n".join(format_check(c)) + "\n", flush=True)
         acc_x += [w.acc_ratio for w in c.windows]
         gyro_x += [w.gyro_ratio for w in c.windows]

@@ -28,6 +28,8 @@ import numpy as np
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
+from sequences.trajectory import Trajectory, quat_to_rotmat
+
 GRAVITY = 9.81                      # m/s², along −z of the world
 WINDOWS_S: tuple[float, ...] = (0.3, 0.5, 1.0)   # typical keyframe intervals
 GAP_FACTOR = 1.5
@@ -65,20 +67,18 @@ class ImuCheck:
     windows: tuple[WindowStats, ...]
 
 
-def gt_at(t_gt_s: np.ndarray, p: np.ndarray, R: np.ndarray, t_s: np.ndarray
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """GT position (N,3) (linear) and attitude (N,3,3) (slerp) at `t_s`, and a mask of the
-    samples inside the GT's span and not inside a gap."""
-    dt = np.diff(t_gt_s)
-    inside = (t_s >= t_gt_s[0]) & (t_s <= t_gt_s[-1])
-    tq = np.clip(t_s, t_gt_s[0], t_gt_s[-1])
-    j = np.clip(np.searchsorted(t_gt_s, tq, side="right") - 1, 0, len(t_gt_s) - 2)
-    a = ((tq - t_gt_s[j]) / dt[j]).clip(0.0, 1.0)
-    p_i = p[j] + a[:, None] * (p[j + 1] - p[j])
-    rel = Rotation.from_matrix(np.einsum("nji,njk->nik", R[j], R[j + 1])).as_rotvec()
-    R_i = np.einsum("nij,njk->nik", R[j], Rotation.from_rotvec(rel * a[:, None]).as_matrix())
-    valid = inside & (dt[j] <= GAP_FACTOR * np.median(dt))
-    return p_i, R_i, valid
+def gt_at(gt: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GT position (N,3) and attitude (N,3,3) at `t_ns` (`Trajectory.interpolate`), and a mask
+    of the samples inside the GT's span and not inside a gap. Masked-out rows hold the origin
+    and the identity, so downstream products stay finite."""
+    t = np.asarray(t_ns, np.int64)
+    p_i, q_i = gt.interpolate(t)
+    dt = np.diff(gt.t_ns)
+    j = np.clip(np.searchsorted(gt.t_ns, t, side="right") - 1, 0, len(dt) - 1)
+    valid = gt.covers(t) & (dt[j] <= GAP_FACTOR * np.median(dt))
+    q_i[~valid] = (1.0, 0.0, 0.0, 0.0)
+    p_i[~valid] = 0.0
+    return p_i, quat_to_rotmat(q_i), valid
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -86,11 +86,13 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
 
 
-def gt_biases(t_gt_s: np.ndarray, p: np.ndarray, R: np.ndarray, t_s: np.ndarray,
-              gyro: np.ndarray, acc: np.ndarray, sg_window_s: float = 0.1
-              ) -> tuple[np.ndarray, np.ndarray]:
+def gt_biases(gt: Trajectory, t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
+              sg_window_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """(acc bias, gyro bias): mean measured − GT-predicted specific force / body rate over the
     valid samples (GT differentiated by Savitzky–Golay inside each gap-free GT segment)."""
+    t_gt_s = (gt.t_ns - gt.t_ns[0]) * 1e-9
+    t_s = (np.asarray(t_ns, np.int64) - gt.t_ns[0]) * 1e-9
+    p = gt.p
     dt = float(np.median(np.diff(t_gt_s)))
     win = max(round(sg_window_s / dt) | 1, 5)
     seg_ok = np.r_[np.diff(t_gt_s) <= GAP_FACTOR * dt, False]
@@ -101,7 +103,7 @@ def gt_biases(t_gt_s: np.ndarray, p: np.ndarray, R: np.ndarray, t_s: np.ndarray,
             h = win // 2
             acc_seg = savgol_filter(p[s:e], win, 3, deriv=2, delta=dt, axis=0)
             a_w[s + h:e - h] = acc_seg[h:-h]
-    _, R_i, valid = gt_at(t_gt_s, p, R, t_s)
+    _, R_i, valid = gt_at(gt, t_ns)
     a_i = np.stack([np.interp(t_s, t_gt_s, a_w[:, k]) for k in range(3)], axis=1)
     f_b = np.einsum("nji,nj->ni", R_i, a_i - np.array([0.0, 0.0, -GRAVITY]))
     ok = valid & np.isfinite(f_b).all(axis=1)
@@ -151,21 +153,19 @@ def rot_errors(t_s: np.ndarray, R_i: np.ndarray, w: np.ndarray, starts: list[int
     return np.degrees(np.linalg.norm(Rotation.from_matrix(err).as_rotvec(), axis=1))
 
 
-def check_imu(name: str, t_gt_ns: np.ndarray, p: np.ndarray, R: np.ndarray,
-              t_imu_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
-              gyro_density: float, acc_density: float,
+def check_imu(name: str, gt: Trajectory, t_imu_ns: np.ndarray, gyro: np.ndarray,
+              acc: np.ndarray, gyro_density: float, acc_density: float,
               windows_s: tuple[float, ...] = WINDOWS_S, seed: int = 0) -> ImuCheck:
-    """The consistency of one IMU stream (t ns, rad/s, m/s²) with its GT (t ns, p m, R w<-b),
+    """The consistency of one IMU stream (t ns, rad/s, m/s²) with its GT (body in world),
     against the calibration's white-noise densities (rad/s/√Hz, m/s²/√Hz)."""
-    if len(t_gt_ns) < 10 or len(t_imu_ns) < 10:
-        raise ValueError(f"{name}: too few ground-truth ({len(t_gt_ns)}) or IMU "
+    if len(gt) < 10 or len(t_imu_ns) < 10:
+        raise ValueError(f"{name}: too few ground-truth ({len(gt)}) or IMU "
                          f"({len(t_imu_ns)}) samples")
-    t0 = int(t_gt_ns[0])
-    t_gt = (np.asarray(t_gt_ns, np.int64) - t0) * 1e-9
-    t_s = (np.asarray(t_imu_ns, np.int64) - t0) * 1e-9
+    t_imu_ns = np.asarray(t_imu_ns, np.int64)
+    t_s = (t_imu_ns - gt.t_ns[0]) * 1e-9
     gyro, acc = np.asarray(gyro, np.float64), np.asarray(acc, np.float64)
-    b_acc, b_gyro = gt_biases(t_gt, p, R, t_s, gyro, acc)
-    p_i, R_i, valid = gt_at(t_gt, p, R, t_s)
+    b_acc, b_gyro = gt_biases(gt, t_imu_ns, gyro, acc)
+    p_i, R_i, valid = gt_at(gt, t_imu_ns)
     a_w = np.einsum("nij,nj->ni", R_i, acc - b_acc) + np.array([0.0, 0.0, -GRAVITY])
     fs = 1.0 / float(np.median(np.diff(t_s)))
     rng = np.random.default_rng(seed)
@@ -184,7 +184,8 @@ def check_imu(name: str, t_gt_ns: np.ndarray, p: np.ndarray, R: np.ndarray,
                                  float(np.sqrt(np.mean(dp_w**2))),
                                  float(np.sqrt(np.mean(rot**2))),
                                  float(np.degrees(gyro_density * np.sqrt(3 * T)))))
-    gaps = int((np.diff(t_gt) > GAP_FACTOR * np.median(np.diff(t_gt))).sum())
+    dt_gt = np.diff(gt.t_ns)
+    gaps = int((dt_gt > GAP_FACTOR * np.median(dt_gt)).sum())
     return ImuCheck(name, b_acc, b_gyro, gaps, float(valid.mean()), tuple(stats))
 
 

@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sequences.imu_check import GRAVITY, check_imu
+from sequences.trajectory import Trajectory, rotmat_to_quat
 
 FS = 200.0
 ACC_D, GYRO_D = 2.0e-3, 1.7e-4          # EuRoC's Kalibr densities
@@ -40,7 +41,8 @@ def _check(noise_x: float, gap: bool = False, seed: int = 1):
     if gap:                                  # a 2 s motion-capture drop-out
         keep[(t_gt > 20.0) & (t_gt < 22.0)] = False
     gt_ns = (t_gt * 1e9).round().astype(np.int64) + 10**18
-    return check_imu("synthetic", gt_ns[keep], p[keep], R[keep], t_ns, gyro, acc, GYRO_D, ACC_D)
+    gt = Trajectory(gt_ns[keep], p[keep], np.array([rotmat_to_quat(r) for r in R[keep]]))
+    return check_imu("synthetic", gt, t_ns, gyro, acc, GYRO_D, ACC_D)
 
 
 @pytest.mark.parametrize("noise_x", [1.0, 10.0])
@@ -66,6 +68,7 @@ def test_gt_gap_windows_are_skipped() -> None:
 
 def test_too_short_input_is_one_clear_error() -> None:
     t, p, R, f_b, w_b = _truth(0.02)
+    t_ns = (t * 1e9).astype(np.int64)
+    gt = Trajectory(t_ns, p, np.array([rotmat_to_quat(r) for r in R]))
     with pytest.raises(ValueError, match="synthetic: too few"):
-        check_imu("synthetic", (t * 1e9).astype(np.int64), p, R, (t * 1e9).astype(np.int64),
-                  w_b, f_b, GYRO_D, ACC_D)
+        check_imu("synthetic", gt, t_ns, w_b, f_b, GYRO_D, ACC_D)
