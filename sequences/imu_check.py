@@ -86,10 +86,12 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
 
 
-def gt_biases(gt: Trajectory, t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
-              sg_window_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def gt_biases(gt: Trajectory, t_ns: np.ndarray, R_i: np.ndarray, valid: np.ndarray,
+              gyro: np.ndarray, acc: np.ndarray, sg_window_s: float = 0.1
+              ) -> tuple[np.ndarray, np.ndarray]:
     """(acc bias, gyro bias): mean measured − GT-predicted specific force / body rate over the
-    valid samples (GT differentiated by Savitzky–Golay inside each gap-free GT segment)."""
+    valid samples (GT differentiated by Savitzky–Golay inside each gap-free GT segment);
+    R_i, valid: the GT attitude at t_ns and its mask, from `gt_at`."""
     t_gt_s = (gt.t_ns - gt.t_ns[0]) * 1e-9
     t_s = (np.asarray(t_ns, np.int64) - gt.t_ns[0]) * 1e-9
     p = gt.p
@@ -103,7 +105,6 @@ def gt_biases(gt: Trajectory, t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarra
             h = win // 2
             acc_seg = savgol_filter(p[s:e], win, 3, deriv=2, delta=dt, axis=0)
             a_w[s + h:e - h] = acc_seg[h:-h]
-    _, R_i, valid = gt_at(gt, t_ns)
     a_i = np.stack([np.interp(t_s, t_gt_s, a_w[:, k]) for k in range(3)], axis=1)
     f_b = np.einsum("nji,nj->ni", R_i, a_i - np.array([0.0, 0.0, -GRAVITY]))
     ok = valid & np.isfinite(f_b).all(axis=1)
@@ -164,8 +165,8 @@ def check_imu(name: str, gt: Trajectory, t_imu_ns: np.ndarray, gyro: np.ndarray,
     t_imu_ns = np.asarray(t_imu_ns, np.int64)
     t_s = (t_imu_ns - gt.t_ns[0]) * 1e-9
     gyro, acc = np.asarray(gyro, np.float64), np.asarray(acc, np.float64)
-    b_acc, b_gyro = gt_biases(gt, t_imu_ns, gyro, acc)
     p_i, R_i, valid = gt_at(gt, t_imu_ns)
+    b_acc, b_gyro = gt_biases(gt, t_imu_ns, R_i, valid, gyro, acc)
     a_w = np.einsum("nij,nj->ni", R_i, acc - b_acc) + np.array([0.0, 0.0, -GRAVITY])
     fs = 1.0 / float(np.median(np.diff(t_s)))
     rng = np.random.default_rng(seed)
