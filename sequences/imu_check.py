@@ -67,15 +67,21 @@ class ImuCheck:
     windows: tuple[WindowStats, ...]
 
 
+def gap_intervals(t_ns: np.ndarray) -> np.ndarray:
+    """(K-1,) mask of the GT intervals longer than GAP_FACTOR × the median (drop-outs)."""
+    dt = np.diff(np.asarray(t_ns, np.int64))
+    return dt > GAP_FACTOR * np.median(dt)
+
+
 def gt_at(gt: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """GT position (N,3) and attitude (N,3,3) at `t_ns` (`Trajectory.interpolate`), and a mask
     of the samples inside the GT's span and not inside a gap. Masked-out rows hold the origin
     and the identity, so downstream products stay finite."""
     t = np.asarray(t_ns, np.int64)
     p_i, q_i = gt.interpolate(t)
-    dt = np.diff(gt.t_ns)
-    j = np.clip(np.searchsorted(gt.t_ns, t, side="right") - 1, 0, len(dt) - 1)
-    valid = gt.covers(t) & (dt[j] <= GAP_FACTOR * np.median(dt))
+    gap = gap_intervals(gt.t_ns)
+    j = np.clip(np.searchsorted(gt.t_ns, t, side="right") - 1, 0, len(gap) - 1)
+    valid = gt.covers(t) & ~gap[j]
     q_i[~valid] = (1.0, 0.0, 0.0, 0.0)
     p_i[~valid] = 0.0
     return p_i, quat_to_rotmat(q_i), valid
@@ -97,7 +103,7 @@ def gt_biases(gt: Trajectory, t_ns: np.ndarray, R_i: np.ndarray, valid: np.ndarr
     p = gt.p
     dt = float(np.median(np.diff(t_gt_s)))
     win = max(round(sg_window_s / dt) | 1, 5)
-    seg_ok = np.r_[np.diff(t_gt_s) <= GAP_FACTOR * dt, False]
+    seg_ok = np.r_[~gap_intervals(gt.t_ns), False]
     a_w = np.full_like(p, np.nan)
     for s, e in _runs(seg_ok):
         e += 1                                        # the segment's last sample
@@ -185,8 +191,7 @@ def check_imu(name: str, gt: Trajectory, t_imu_ns: np.ndarray, gyro: np.ndarray,
                                  float(np.sqrt(np.mean(dp_w**2))),
                                  float(np.sqrt(np.mean(rot**2))),
                                  float(np.degrees(gyro_density * np.sqrt(3 * T)))))
-    dt_gt = np.diff(gt.t_ns)
-    gaps = int((dt_gt > GAP_FACTOR * np.median(dt_gt)).sum())
+    gaps = int(gap_intervals(gt.t_ns).sum())
     return ImuCheck(name, b_acc, b_gyro, gaps, float(valid.mean()), tuple(stats))
 
 
