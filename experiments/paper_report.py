@@ -10,7 +10,6 @@ exists, with N. Nothing is tuned: the rows are what the runs produced.
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
@@ -20,174 +19,23 @@ import numpy as np
 
 from adaptslam.paths import atomic_write_text
 from experiments import claims as cl
-from experiments.loop_audit import AUDIT_KEY
-from experiments.sweeps import PAPER_SEQUENCES, SWEEPS, Sweep
+from experiments.report_rows import (
+    GLOBAL_MAP_SWEEPS,
+    UNPINNED,
+    canon,
+    cell_of,
+    claim_metric,
+    claim_pairs,
+    grid_cells,
+    grid_specs,
+    load_rows,
+    spec_field,
+    sweep_metric,
+    sweep_rows,
+)
+from experiments.sweeps import SWEEPS, Sweep
 
-MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "upload_policy",
-                                 "l_loc", "l_f", "constraint", "share")
-UNPINNED = "unpinned"       # runs stored before code revisions were recorded per sweep run
-LATENCY_PARTS: tuple[str, ...] = ("latency.local_map_selection.mean", "latency.local_ba.mean")
-
-
-def local_map_latency_ms(metrics: dict[str, float | None]) -> float | None:
-    """Table I metric of one run when the runner did not store `local_map_latency_ms` (from
-    summary.json): latency.local_map_total.mean, else local_map_selection + local_ba means
-    of the telemetry [ms]."""
-    tot = metrics.get("latency.local_map_total.mean")
-    if tot is not None:
-        return float(tot)
-    parts = [metrics.get(k) for k in LATENCY_PARTS]
-    return float(sum(parts)) if all(p is not None for p in parts) else None  # type: ignore[misc]
-
-
-def load_rows(store: Any) -> list[dict[str, Any]]:
-    """Every sweep run in the store: {run_id, status, spec, metrics, error, seconds}."""
-    rows = []
-    for r in store.runs():
-        spec = r["extra"].get("spec")
-        if not isinstance(spec, dict):
-            continue
-        mets = {k: v for k, (v, _) in store.metrics(r["run_id"]).items()}
-        if mets.get(cl.LATENCY_METRIC) is None:
-            mets[cl.LATENCY_METRIC] = local_map_latency_ms(mets)
-        rows.append({"run_id": r["run_id"], "status": r["status"], "spec": spec,
-                     "metrics": mets, "error": r["extra"].get("error"),
-                     "seconds": r["extra"].get("seconds"),
-                     "code_rev": r["extra"].get("code_rev") or UNPINNED,
-                     "source_dir": r["extra"].get("source_dir"),
-                     "loop_audit": (r["extra"].get(AUDIT_KEY) or {}).get("row")})
-    return rows
-
-
-def _canon(x: Any) -> str:
-    return json.dumps(x, sort_keys=True, default=str)
-
-
-def _sig(spec: dict[str, Any]) -> tuple[Any, ...]:
-    # an ablation's overrides (absent from the specs of runs without any) tell its runs
-    # apart from the figure's own: fig5-horizon's cells are fig5's plus one override
-    extra = _canon(list(spec.get("overrides") or []))
-    return (*(_canon(spec.get(f)) for f in MATCH_FIELDS if f != "sequence"), extra)
-
-
-def _stored_spec(spec: Any) -> dict[str, Any]:
-    """A RunSpec as the nested dict a stored run's spec is compared with."""
-    from dataclasses import asdict
-
-    return {**asdict(spec), "constraint": asdict(spec.constraint)}
-
-
-def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
-               ) -> dict[tuple[Any, Any, str], list[dict]]:
-    """Rows belonging to `sweep`, keyed by variant (max_frames, edge, code revision: runs of
-    different code are never pooled into one claim): the row's spec matches
-    one of the sweep's cells in everything but the sequence, and the sequence is one of the
-    sweep's or a stand-in outside every sweep's set (e.g. euroc-micro via --sequences; not
-    fig2-degraded's render, whose cells are fig2's)."""
-    cells = {_sig(_stored_spec(s)) for s in sweep.expand(trials=1)}
-    named = {*PAPER_SEQUENCES, *(q for sw in SWEEPS.values() for q in sw.sequences)}
-    out: dict[tuple[Any, Any, str], list[dict]] = defaultdict(list)
-    for r in rows:
-        seq = r["spec"].get("sequence")
-        if _sig(r["spec"]) in cells and (seq in sweep.sequences or seq not in named):
-            out[(r["spec"].get("max_frames"), r["spec"].get("edge"),
-                 str(r.get("code_rev") or UNPINNED))].append(r)
-    return out
-
-
-def _cell_of(spec: dict[str, Any], drop: tuple[str, ...] = ("policy",)) -> tuple[Any, ...]:
-    keys = ("sequence", "mode", "l_loc", "constraint")
-    return tuple(_canon(spec.get(k)) for k in keys if k not in drop)
-
-
-def _field(spec: dict[str, Any], name: str) -> Any:
-    if name == "bandwidth":
-        c = spec.get("constraint") or {}
-        return float(c["value"]) if c.get("kind") == "bandwidth" else None
-    return spec.get(name)
-
-
-GLOBAL_MAP_SWEEPS: tuple[str, ...] = ("fig4",)   # the paper reports the edge's global map
-
-
-def _has(rows: Iterable[dict[str, Any]], metric: str) -> bool:
-    return any(r["status"] == "complete" and r["metrics"].get(metric) is not None
-               for r in rows)
-
-
-def claim_metric(claim: cl.Claim, rows: list[dict[str, Any]]) -> str:
-    """The metric `claim` is judged on: its own when a complete row has it, else its fallback."""
-    if claim.fallback is None or _has(rows, claim.metric):
-        return claim.metric
-    return claim.fallback
-
-
-def sweep_metric(sweep: Sweep, rows: list[dict[str, Any]]) -> tuple[str, bool]:
-    """(metric of the section's table, True when it is the device-ATE fallback of a sweep that
-    reports the global map)."""
-    if sweep.figure == "table1":
-        return cl.LATENCY_METRIC, False
-    if sweep.figure in GLOBAL_MAP_SWEEPS:
-        ok = _has(rows, cl.GLOBAL_MAP_METRIC)
-        return (cl.GLOBAL_MAP_METRIC, False) if ok else (cl.DEVICE_ATE_METRIC, True)
-    return cl.DEVICE_ATE_METRIC, False
-
-
-def _claim_sides(claim: cl.Claim) -> tuple[tuple[tuple[tuple[str, object], ...], str],
-                                           tuple[tuple[tuple[str, object], ...], str],
-                                           tuple[str, ...]]:
-    """((selection, policy) of group A, of group B, spec fields dropped from the cell key)."""
-    if claim.kind == "increase":
-        return (claim.where, claim.policy), (claim.against, claim.baseline), ("policy", "l_loc")
-    # orbslam3 ignores l_loc (its cells have none): pair it with every l_loc
-    drop = ("policy", "l_loc") if "orbslam3" in (claim.policy, claim.baseline) else ("policy",)
-    return (claim.where, claim.policy), (claim.where, claim.baseline), drop
-
-
-def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None = None
-                ) -> list[tuple[list[float], list[float]]]:
-    """(values A, values B) per cell for `claim` from complete rows, on `metric` (default:
-    claim_metric)."""
-    metric = metric or claim_metric(claim, rows)
-    (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
-
-    def vals(select: tuple[tuple[str, object], ...], policy: str) -> dict[tuple[Any, ...],
-                                                                          list[float]]:
-        g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
-        for r in rows:
-            s = r["spec"]
-            if r["status"] != "complete" or s.get("policy") != policy:
-                continue
-            if any(_field(s, k) != v for k, v in select):
-                continue
-            v = r["metrics"].get(metric)
-            if v is not None and np.isfinite(v):
-                g[_cell_of(s, drop)].append(float(v))
-        return g
-
-    a, b = vals(sel_a, pol_a), vals(sel_b, pol_b)
-    return [(a[k], b[k]) for k in sorted(set(a) & set(b))]
-
-
-def grid_specs(sweep: Sweep, rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The specs (as stored dicts) of one trial of `sweep`'s whole grid: on the sweep's own
-    sequences, or on the stand-ins a section ran (euroc-micro smoke runs) when it ran none of
-    them. A claim is judged only on a section that covers its cells of this grid."""
-    present = {r["spec"].get("sequence") for r in rows}
-    seqs = sweep.sequences if present & set(sweep.sequences) else tuple(sorted(map(str, present)))
-    return [_stored_spec(s) for s in sweep.expand(trials=1, sequences=seqs)]
-
-
-def grid_cells(claim: cl.Claim, specs: Iterable[dict[str, Any]]) -> int:
-    """How many cells `claim` averages over in the grid `specs` (grid_specs)."""
-    (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
-    specs = list(specs)
-
-    def cells(select: tuple[tuple[str, object], ...], policy: str) -> set[tuple[Any, ...]]:
-        return {_cell_of(s, drop) for s in specs if s.get("policy") == policy
-                and all(_field(s, k) == v for k, v in select)}
-
-    return len(cells(sel_a, pol_a) & cells(sel_b, pol_b))
+__all__ = ["load_rows", "sweep_rows", "write_paper_report"]
 
 
 def _verdict_text(c: dict[str, Any]) -> str:
@@ -268,13 +116,16 @@ def _panel(sweep: Sweep, spec: dict[str, Any]) -> str:
     return f"{spec['sequence']}-{'V' if spec['mode'] == 'stereo' else 'VI'}"
 
 
-def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[str, Any]],
-                   out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
-    from evaluation import plots
+def _constraint_label(con: dict[str, Any]) -> str:
+    """A run's upload constraint as the tables print it (trace name, Mbit/s, share, unlimited)."""
+    return con.get("trace") or (f"{con['value']:g} Mbit/s" if con["kind"] == "bandwidth"
+                                else (f"{con['value']:g} of KFs" if con["kind"] == "fraction"
+                                      else "unlimited"))
 
-    metric, fallback = sweep_metric(sweep, rows)
-    unit = "ms" if sweep.figure == "table1" else "m"
-    gmap = sweep.figure in GLOBAL_MAP_SWEEPS
+
+def _section_header(sweep: Sweep, variant: tuple[Any, Any, str], metric: str,
+                    fallback: bool) -> list[str]:
+    """Title, what the runs were (edge path, frames, code revision) and the ATE the table uses."""
     max_frames, edge, rev = variant
     label = ("full sequences" if max_frames is None else f"first {max_frames} frames") + (
         ", unpinned code" if rev == UNPINNED else f", code {rev[:7]}") + (
@@ -293,35 +144,48 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
         L += [f"Code revision of these runs: `{rev[:12]}"
               f"{'+dirty' if rev.endswith('+dirty') else ''}` (runs of other revisions are "
               "reported in their own sections).", ""]
-    if gmap and not fallback:
+    if sweep.figure in GLOBAL_MAP_SWEEPS and not fallback:
         L += [f"ATE in this table and its claims: **{cl.METRIC_LABELS[metric]}**, as the "
               "paper's Fig. 4; `device ATE` is the device trajectory's, for comparison; `N failed` "
               "includes complete runs without a global-map ATE (< 3 keyframes on the edge).", ""]
-    elif gmap:
+    elif sweep.figure in GLOBAL_MAP_SWEEPS:
         L += ["ATE in this table and its claims: **fallback to the "
               f"{cl.METRIC_LABELS[metric]}** — no run of this section recorded the edge's "
               "global-map ATE (runs made before global_map.txt was written, or without an "
               "edge). The paper's Fig. 4 reports the global map's ATE.", ""]
+    return L
+
+
+class _CellValues:
+    """The per-cell ATEs a section's table collected, grouped for its plots."""
+
+    def __init__(self) -> None:
+        self.panels: dict[str, dict[str, list[float]]] = defaultdict(dict)  # panel → policy → ATEs
+        self.by_constraint: dict[str, dict[str, list[float]]] = {}  # policy → constraint → ATEs
+        self.constraints: list[str] = []                             # in the sweep's order
+
+
+def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str,
+                extra: bool) -> tuple[list[str], _CellValues]:
+    """One table row per (cell, policy) in the sweep's own order, and the values it shows.
+    `extra`: add the device ATE and edge-map size (global-map sweeps)."""
+    unit = "ms" if sweep.figure == "table1" else "m"
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        cells[(*_cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
-    what = ("global-map ATE" if metric == cl.GLOBAL_MAP_METRIC else
-            "device ATE (fallback)" if fallback else "")
+        cells[(*cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
     head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean " \
            f"{what + ' ' if what else ''}[{unit}] | std | 95% CI | tracked | KFs | uploaded " \
            f"| mean K_loc | LM errors |"
-    extra = gmap and not fallback
     if extra:
         head += " device ATE [m] | KFs on edge |"
-    L += [head, "|" + "---|" * (17 if extra else 15)]
+    L = [head, "|" + "---|" * (17 if extra else 15)]
     defined = sweep.expand(trials=1)
     order = {p: i for i, p in enumerate(dict.fromkeys(s.policy for s in defined))}
     # cells in the sweep's own order (e.g. unlimited, 160, 80, 40, 20 Mbit/s), not by text
     cell_order = {c: i for i, c in enumerate(dict.fromkeys(
-        _cell_of(s.spec_dict(), ()) for s in defined))}
-    panels: dict[str, dict[str, list[float]]] = defaultdict(dict)
-    by_constraint: dict[str, dict[str, list[float]]] = {}     # policy → constraint → ATEs
-    cons_order: list[str] = []
+        cell_of(s.spec_dict(), ()) for s in defined))}
+    vals = _CellValues()
+    d = 1 if unit == "ms" else 4
     for key in sorted(cells, key=lambda k: (cell_order.get(k[:-1], len(cell_order)), k[:-1],
                                             order.get(k[-1], 99))):
         rs = cells[key]
@@ -329,11 +193,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
         ok = [float(r["metrics"][metric]) for r in rs if r["status"] == "complete"
               and r["metrics"].get(metric) is not None]
         m, sd, lo, hi = cl.mean_std_ci(ok)
-        con = s["constraint"]
-        cons = con.get("trace") or (f"{con['value']:g} Mbit/s" if con["kind"] == "bandwidth"
-                                   else (f"{con['value']:g} of KFs" if con["kind"] == "fraction"
-                                         else "unlimited"))
-        d = 1 if unit == "ms" else 4
+        cons = _constraint_label(s["constraint"])
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
                  f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
                  f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
@@ -344,18 +204,31 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
                  + (f" {_mean_of(rs, cl.DEVICE_ATE_METRIC, 4)} | "
                     f"{_mean_of(rs, 'global_map_keyframes', 0)} |" if extra else ""))
         if ok:
-            panels[_panel(sweep, s)][s["policy"]] = ok
-            by_constraint.setdefault(s["policy"], {})[cons] = ok
-            if cons not in cons_order:
-                cons_order.append(cons)
-    if sweep.figure == "table1":
-        L += ["", "Split per keyframe (mean over runs of the per-run mean, ms): policy — "
-              "selection / local BA: " + ", ".join(
-                  f"{p} {_mean_of(rs_, 'summary.local_map_selection_ms', 2)} / "
-                  f"{_mean_of(rs_, 'summary.local_ba_ms', 1)}"
-                  for p, rs_ in _by_policy(rows).items()) + "."]
-        L += ["", "Paper, Table I (ms): " + ", ".join(
-            f"{p} {m:.1f}±{s:.1f}" for p, (m, s) in cl.TABLE1_PAPER_MS.items()) + "."]
+            vals.panels[_panel(sweep, s)][s["policy"]] = ok
+            vals.by_constraint.setdefault(s["policy"], {})[cons] = ok
+            if cons not in vals.constraints:
+                vals.constraints.append(cons)
+    return L, vals
+
+
+def _table1_notes(rows: list[dict[str, Any]]) -> list[str]:
+    """Table I's split of the latency into selection / local BA, and the paper's numbers."""
+    return ["", "Split per keyframe (mean over runs of the per-run mean, ms): policy — "
+            "selection / local BA: " + ", ".join(
+                f"{p} {_mean_of(rs_, 'summary.local_map_selection_ms', 2)} / "
+                f"{_mean_of(rs_, 'summary.local_ba_ms', 1)}"
+                for p, rs_ in _by_policy(rows).items()) + ".",
+            "", "Paper, Table I (ms): " + ", ".join(
+                f"{p} {m:.1f}±{s:.1f}" for p, (m, s) in cl.TABLE1_PAPER_MS.items()) + "."]
+
+
+def _section_plots(sweep: Sweep, variant: tuple[Any, Any, str], vals: _CellValues, what: str,
+                   out_dir: Path, img_rel: str) -> list[str]:
+    """Box plots per panel (+ ATE against the constraint for Figs. 5 and 6); their links."""
+    from evaluation import plots
+
+    max_frames, edge, rev = variant
+    panels = vals.panels
     if sweep.figure == "fig3" and "l_loc=any" in panels:   # orbslam3: the same in every panel
         ref = panels.pop("l_loc=any")
         for g in panels.values():
@@ -374,25 +247,29 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             plots.plot_ate_by_policy(out_dir / img_rel / name, groups,
                                      f"{sweep.name} {panel}: RMS {what or 'ATE'} over trials")
         files.append(f"{img_rel}/{name}")
-    if sweep.figure in ("fig5", "fig6") and len(cons_order) > 1:
+    if sweep.figure in ("fig5", "fig6") and len(vals.constraints) > 1:
         name = f"{sweep.name}{tag}_ate_vs_{'trace' if sweep.figure == 'fig6' else 'bandwidth'}.png"
         plots.plot_ate_vs_constraint(
-            out_dir / img_rel / name, by_constraint, cons_order,
+            out_dir / img_rel / name, vals.by_constraint, vals.constraints,
             f"{sweep.name}: RMS {what or 'ATE'} (mean line, trials as dots)",
             "4G trace" if sweep.figure == "fig6" else "link capacity (SLAM share "
             f"{sweep.share:g})")
         files.insert(0, f"{img_rel}/{name}")
-    if files:
-        L += [""] + [f"![{f}]({f})" for f in files]
-    L += _audit_section(rows)
-    L += ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
-          "|---|---|---|---|---|---|---|"]
+    return [""] + [f"![{f}]({f})" for f in files] if files else []
+
+
+def _claims_table(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[str, Any]]
+                  ) -> tuple[list[str], list[dict[str, Any]]]:
+    """The paper's claims on this section's runs, with verdicts (none on part of the grid)."""
+    max_frames, edge, rev = variant
+    L = ["", "### Claims", "", "| claim | paper | ours | 95% CI | cells | min N | verdict |",
+         "|---|---|---|---|---|---|---|"]
     results = []
     grid = grid_specs(sweep, rows)
     for c in (c for c in cl.CLAIMS if c.sweep == sweep.figure):
         # a breakdown is shown where the figure's grid spans several values of its field
         # (Fig. 2's modes), so a section missing one mode says so instead of hiding it
-        if c.breakdown_of and len({_field(s, c.breakdown_of) for s in grid}) < 2:
+        if c.breakdown_of and len({spec_field(s, c.breakdown_of) for s in grid}) < 2:
             continue
         n_grid = grid_cells(c, grid)
         if n_grid == 0 and sweep.name != sweep.figure:
@@ -419,6 +296,12 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             L.append(f"| {text} | {_pct(c.paper, c.kind)} | {_pct(est.value, c.kind)} | "
                      f"[{_pct(est.lo, c.kind)}, {_pct(est.hi, c.kind)}] | {est.cells} of "
                      f"{n_grid} | {est.min_trials} | **{shown}** |")
+    return L, results
+
+
+def _failures_and_timing(rows: list[dict[str, Any]]) -> list[str]:
+    """The failed runs with their errors (first 15) and the wall / CPU time per run [s]."""
+    L: list[str] = []
     failed = [r for r in rows if r["status"] != "complete"]
     if failed:
         L += ["", f"### Failed runs ({len(failed)})", ""]
@@ -436,6 +319,24 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
               f"{np.max(secs):.0f} s over {len(secs)} runs" + (
                   f"; CPU time (device process) mean {np.mean(cpu):.0f} s over {len(cpu)} runs"
                   if cpu else "") + "."]
+    return L
+
+
+def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[str, Any]],
+                   out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
+    """One report section: the runs of `sweep` at one variant (max_frames, edge, code rev)."""
+    metric, fallback = sweep_metric(sweep, rows)
+    what = ("global-map ATE" if metric == cl.GLOBAL_MAP_METRIC else
+            "device ATE (fallback)" if fallback else "")
+    table, vals = _cell_table(sweep, rows, metric, what,
+                              extra=sweep.figure in GLOBAL_MAP_SWEEPS and not fallback)
+    L = [*_section_header(sweep, variant, metric, fallback), *table]
+    if sweep.figure == "table1":
+        L += _table1_notes(rows)
+    L += _section_plots(sweep, variant, vals, what, out_dir, img_rel)
+    L += _audit_section(rows)
+    claims, results = _claims_table(sweep, variant, rows)
+    L += claims + _failures_and_timing(rows)
     return [*L, ""], results
 
 
@@ -451,7 +352,7 @@ def _audit_section(rows: list[dict[str, Any]]) -> list[str]:
         return []
     gts: dict[str, Any] = {}
     audited, errors, absent = [], 0, 0
-    for r in sorted(edged, key=lambda r: (_canon(r["spec"]["constraint"]),
+    for r in sorted(edged, key=lambda r: (canon(r["spec"]["constraint"]),
                                           r["spec"]["policy"], r["spec"]["seed"])):
         s, a = r["spec"], r.get("loop_audit")
         if a is None:
