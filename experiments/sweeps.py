@@ -276,7 +276,7 @@ class Sweep:
 # densities left our VI less accurate than stereo on every sequence (session 11); filters and
 # smoothers commonly inflate them (VINS-Mono's EuRoC config: gyro 0.004 vs Kalibr's 1.7e-4,
 # acc 0.08 vs 2.0e-3). Pick k on one policy (`--policies orbslam3`), then run the figure at it.
-IMU_NOISE_SCALES: tuple[float, ...] = (3.0, 10.0, 30.0, 100.0)
+IMU_NOISE_SCALES: tuple[float, ...] = (3.0, 10.0, 30.0, 100.0, 300.0)
 
 
 def _imu_noise_ablation(fig: str, k: float) -> Sweep:
