@@ -57,6 +57,7 @@ def load_rows(store: Any) -> list[dict[str, Any]]:
 
 
 def canon(x: Any) -> str:
+    """x as sorted-key JSON: the comparable form of a spec field (dicts, lists, None)."""
     return json.dumps(x, sort_keys=True, default=str)
 
 
@@ -93,11 +94,13 @@ def sweep_rows(sweep: Sweep, rows: Iterable[dict[str, Any]]
 
 
 def cell_of(spec: dict[str, Any], drop: tuple[str, ...] = ("policy",)) -> tuple[Any, ...]:
+    """The cell a run belongs to: (sequence, mode, l_loc, constraint) minus `drop`, canonical."""
     keys = ("sequence", "mode", "l_loc", "constraint")
     return tuple(canon(spec.get(k)) for k in keys if k not in drop)
 
 
 def spec_field(spec: dict[str, Any], name: str) -> Any:
+    """A spec field a claim selects on; `bandwidth` is the constraint's Mbit/s (else None)."""
     if name == "bandwidth":
         c = spec.get("constraint") or {}
         return float(c["value"]) if c.get("kind") == "bandwidth" else None
@@ -106,6 +109,7 @@ def spec_field(spec: dict[str, Any], name: str) -> Any:
 
 
 def has_metric(rows: Iterable[dict[str, Any]], metric: str) -> bool:
+    """Whether any complete row recorded `metric`."""
     return any(r["status"] == "complete" and r["metrics"].get(metric) is not None
                for r in rows)
 
