@@ -144,11 +144,12 @@ def _section_header(sweep: Sweep, variant: tuple[Any, Any, str], metric: str,
         L += [f"Code revision of these runs: `{rev[:12]}"
               f"{'+dirty' if rev.endswith('+dirty') else ''}` (runs of other revisions are "
               "reported in their own sections).", ""]
-    if sweep.figure in GLOBAL_MAP_SWEEPS and not fallback:
+    gmap = sweep.figure in GLOBAL_MAP_SWEEPS
+    if gmap and not fallback:
         L += [f"ATE in this table and its claims: **{cl.METRIC_LABELS[metric]}**, as the "
               "paper's Fig. 4; `device ATE` is the device trajectory's, for comparison; `N failed` "
               "includes complete runs without a global-map ATE (< 3 keyframes on the edge).", ""]
-    elif sweep.figure in GLOBAL_MAP_SWEEPS:
+    elif gmap:
         L += ["ATE in this table and its claims: **fallback to the "
               f"{cl.METRIC_LABELS[metric]}** — no run of this section recorded the edge's "
               "global-map ATE (runs made before global_map.txt was written, or without an "
