@@ -11,7 +11,8 @@ Edge link (`--edge inproc|zenoh`, built by device.cli or passed in): the loop ca
 `on_keyframe(kf)` (kf.extra["covis"] set) per inserted keyframe, `tick(seq_time_s)` per frame
 and `poll_map()` → [(kf_id, T_w_c)]: those keyframes get the edge's pose and join the anchor
 pool K_g,user used by the local-map policy. Telemetry kinds: run, pose, keyframe, latency,
-counter, kf_event.
+counter, kf_event, map_merge (one per merged downlink: how far it moved the listed and the
+newest keyframe).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from adaptslam.config import Config
 from adaptslam.paths import atomic_write_text
 from device.metrics import ate_se3, percentiles, tum_text
 from device.player import Player
-from slam.camera import StereoCamera, se3_inv
+from slam.camera import StereoCamera, pose_delta, se3_inv
 from slam.features import OrbExtractor
 from slam.imu import ImuFrontend, ImuNoiseParams
 from slam.local_mapping import LocalMapper, LocalMapStats
@@ -50,6 +51,40 @@ def camera_of(seq: Any) -> tuple[StereoCamera, Any]:
     cam = StereoCamera(float(rect.fx), float(rect.fy), float(rect.cx), float(rect.cy),
                        float(rect.baseline_m), int(c.width), int(c.height))
     return cam, rect
+
+
+def merge_edge_poses(mp: Map, merged: dict[int, np.ndarray], anchors: set[int],
+                     seq_t: float) -> dict[str, Any]:
+    """Merge the edge's keyframe poses (T_w_c, listed keyframes ⊆ mp) into the device map
+    (Map.apply_corrections with the edge's keyframes = anchors ∪ listed) and return what it
+    did: keyframes listed / moved, the largest move of a listed keyframe and the jump of the
+    device's newest keyframe (metres, degrees) at sequence time seq_t [s]."""
+    newest = max(mp.keyframes)
+    T_before = mp.keyframes[newest].T_w_c.copy()
+    shifts = [pose_delta(mp.keyframes[k].T_w_c, np.asarray(T, np.float64))
+              for k, T in merged.items()]
+    moved = mp.apply_corrections(merged, on_edge=anchors | set(merged))
+    jump_m, jump_rad = pose_delta(T_before, mp.keyframes[newest].T_w_c)
+    return {"t_s": float(seq_t), "listed": len(merged), "moved": moved,
+            "listed_max_m": max(d for d, _ in shifts),
+            "listed_max_deg": float(np.degrees(max(r for _, r in shifts))),
+            "newest_kf": int(newest), "newest_jump_m": jump_m,
+            "newest_jump_deg": float(np.degrees(jump_rad))}
+
+
+def merge_summary(merges: list[dict[str, Any]]) -> dict[str, Any]:
+    """summary.json's `map_merges`: how many edge downlinks were merged, how far they moved
+    the listed keyframes and the device's newest keyframe (metres, degrees; world frame), and
+    the five largest jumps of the newest keyframe (sequence time, m, deg) — where a merge
+    shows up as a step in the device trajectory."""
+    jumps = sorted(merges, key=lambda r: r["newest_jump_m"], reverse=True)
+    return {"n": len(merges), "keyframes_moved": sum(r["moved"] for r in merges),
+            "listed_max_m": max((r["listed_max_m"] for r in merges), default=0.0),
+            "newest_jump_max_m": max((r["newest_jump_m"] for r in merges), default=0.0),
+            "newest_jump_sum_m": float(sum(r["newest_jump_m"] for r in merges)),
+            "newest_jump_max_deg": max((r["newest_jump_deg"] for r in merges), default=0.0),
+            "largest": [[round(r["t_s"], 2), round(r["newest_jump_m"], 4),
+                         round(r["newest_jump_deg"], 3)] for r in jumps[:5]]}
 
 
 def graph_json(graph: Any, kf_log: list[dict[str, Any]], mode: str, imu_weight: float,
@@ -133,6 +168,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     policy = get_policy(run.policy, cfg.selection)
     l_loc, l_f = cfg.local_map_sizes(run.mode)
     anchors: set[int] = set()
+    merges: list[dict[str, Any]] = []     # one record per merged edge downlink
     lm_stats: list[LocalMapStats] = []
 
     kf_log_by_id: dict[int, dict[str, Any]] = {}
@@ -278,7 +314,9 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             edge_link.tick(seq_t)
             merged = {int(k): T for k, T in edge_link.poll_map() if k in mp.keyframes}
             if merged:      # poses, device-only keyframes and points move together
-                mp.apply_corrections(merged, on_edge=anchors | set(merged))
+                rec = merge_edge_poses(mp, merged, anchors, seq_t)
+                merges.append(rec)
+                tel.emit("map_merge", seq_t, rec)
             # time the edge path takes from the tracking loop (an in-process edge: all of it)
             lat["edge_link"].append(edge_ms + (time.perf_counter() - t_e) * 1e3)
             for kf_id in merged:
@@ -326,6 +364,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             "error_messages": [s.error for s in lm_stats if s.error][:10],
             **_fusion_summary(lm_stats, graph, cfg.selection.min_covis_weight)},
         "anchors": len(anchors),
+        "map_merges": merge_summary(merges),
     }
     if fcache is not None:       # ORB/stereo timings of this run are the cache's
         summary["frontend_cache"] = fcache.stats()

@@ -308,7 +308,8 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
 def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     """Metrics from the device's summary.json (present with or without telemetry.jsonl):
     local_map_latency_ms = mean local-map selection + mean local BA per keyframe (Table I),
-    and the run's tracking/keyframe/speed counters."""
+    the run's tracking/keyframe/speed counters and how far edge merges moved the newest
+    keyframe (summary.map_merges.*)."""
     import json
 
     p = device_dir / "summary.json"
@@ -336,6 +337,11 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     for k in ("mean_local", "mean_fixed", "errors"):
         if isinstance(lm.get(k), int | float):
             out[f"summary.local_mapping.{k}"] = (float(lm[k]), "")
+    mm = s.get("map_merges") if isinstance(s.get("map_merges"), dict) else {}
+    for k, unit in (("n", "merges"), ("newest_jump_max_m", "m"), ("newest_jump_sum_m", "m"),
+                    ("newest_jump_max_deg", "deg")):
+        if isinstance(mm.get(k), int | float):
+            out[f"summary.map_merges.{k}"] = (float(mm[k]), unit)
     gm = s.get("global_map") if isinstance(s.get("global_map"), dict) else {}
     for k, unit in (("keyframes", "keyframes"), ("loops", "loops"), ("settle_s", "s")):
         if isinstance(gm.get(k), int | float):

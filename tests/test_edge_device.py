@@ -36,6 +36,8 @@ def test_device_loop_with_inproc_edge(tmp_path) -> None:
     assert edge["devices"]["dev0"]["n_kf"] == n_kf and edge["rejected"] == 0
     assert set(up.edge_poses) == set(up.acked)                 # merged back (K_g,user)
     assert summary["edge_link"]["uploader"]["sent_msgs"] >= 1
+    # downlinks merged during the run (here they arrive after it: the drain merges them)
+    assert summary["map_merges"]["n"] == 0 and summary["map_merges"]["largest"] == []
     assert (tmp_path / "trajectory.txt").exists()
 
 

@@ -288,3 +288,20 @@ def test_time_estimate_from_stored_runs_of_the_same_kind(tmp_path: Path) -> None
         assert e.seconds == pytest.approx(90.0 * (len(specs) - 2) / 2)
         other = get_sweep("fig2").expand(trials=1, sequences=("V101",))
         assert estimate(other, st, 1).unknown == len(other)
+
+
+def test_merge_jumps_reach_the_archived_metrics(tmp_path: Path) -> None:
+    """summary.json's map_merges (device.run.merge_summary) → summary.map_merges.* metrics,
+    so a sweep run folder without telemetry still says how far edge merges moved the device."""
+    import json
+
+    (tmp_path / "summary.json").write_text(json.dumps({"map_merges": {
+        "n": 7, "keyframes_moved": 90, "listed_max_m": 0.2, "newest_jump_max_m": 0.05,
+        "newest_jump_sum_m": 0.11, "newest_jump_max_deg": 0.4, "largest": []}}))
+    m = runner.summary_metrics(tmp_path)
+    assert m["summary.map_merges.n"] == (7.0, "merges")
+    assert m["summary.map_merges.newest_jump_max_m"] == (0.05, "m")
+    assert m["summary.map_merges.newest_jump_sum_m"] == (0.11, "m")
+    assert m["summary.map_merges.newest_jump_max_deg"] == (0.4, "deg")
+    (tmp_path / "summary.json").write_text(json.dumps({"map_merges": None}))
+    assert not any(k.startswith("summary.map_merges") for k in runner.summary_metrics(tmp_path))

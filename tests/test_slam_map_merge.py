@@ -110,3 +110,29 @@ def test_se3_interpolate_endpoints_and_midpoint() -> None:
     np.testing.assert_allclose(se3_interpolate(A, M, 1.0), M, atol=1e-12)
     R = M[:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_merge_record_reports_the_jump_of_the_newest_keyframe() -> None:
+    """device.run.merge_edge_poses: the edge moves its newest keyframe (2) by 0.1 m along x;
+    the device-only keyframes 3, 4 beyond it move with it, so the record reports a 0.1 m
+    jump of keyframe 4 and the listed move; merge_summary adds the records up."""
+    from device.run import merge_edge_poses, merge_summary
+
+    mp = Map()
+    for k in range(5):
+        mp.add_keyframe(_kf(k, se3_exp(np.array([0.2 * k, 0, 0, 0, 0, 0]))))
+    shift = se3_exp(np.array([0.1, 0, 0, 0, 0, 0]))
+    rec = merge_edge_poses(mp, {2: shift @ mp.keyframes[2].T_w_c}, {0, 1, 2}, 12.5)
+    assert rec["listed"] == 1 and rec["moved"] == 3 and rec["newest_kf"] == 4
+    assert abs(rec["newest_jump_m"] - 0.1) < 1e-12 and rec["newest_jump_deg"] < 1e-9
+    assert abs(rec["listed_max_m"] - 0.1) < 1e-12
+    np.testing.assert_allclose(mp.keyframes[1].T_w_c[:3, 3], [0.2, 0, 0], atol=1e-12)
+    still = merge_edge_poses(mp, {2: mp.keyframes[2].T_w_c.copy()}, {0, 1, 2}, 13.0)
+    assert still["newest_jump_m"] < 1e-12
+    s = merge_summary([rec, still])
+    assert s["n"] == 2 and s["keyframes_moved"] == 3 + still["moved"]
+    assert abs(s["newest_jump_max_m"] - 0.1) < 1e-12 and abs(s["newest_jump_sum_m"] - 0.1) < 1e-9
+    assert s["largest"][0] == [12.5, 0.1, 0.0]
+    assert merge_summary([]) == {"n": 0, "keyframes_moved": 0, "listed_max_m": 0.0,
+                                 "newest_jump_max_m": 0.0, "newest_jump_sum_m": 0.0,
+                                 "newest_jump_max_deg": 0.0, "largest": []}
