@@ -35,14 +35,18 @@ log = logging.getLogger(__name__)
 
 
 def load_link_traces(cfg: Any) -> tuple[Any, Any]:
-    """(up, down) traces of cfg.link, time-scaled and offset, looping."""
+    """(up, down) traces of cfg.link, offset and looping, on the sequence clock.
+
+    link.time_scale is NOT applied: this link (and the uploader's windows) run in sequence
+    time, so a sequence second carries one trace second's bytes whatever the playback speed —
+    what the compose testbed's netem gives by stretching the trace by 1/s in wall time and
+    multiplying its capacity by s (DESIGN §5). Scaling here as well gave an in-process run at
+    s = 0.25 a quarter of the compose run's bytes per sequence second, varying 4× slower."""
     from traces import load_trace
 
     lk = cfg.link
-    up = load_trace(lk.up_trace).scaled(time_scale=lk.time_scale, offset_s=lk.offset_s,
-                                        loop=True)
-    down = load_trace(lk.down_trace).scaled(time_scale=lk.time_scale, offset_s=lk.offset_s,
-                                            loop=True)
+    up = load_trace(lk.up_trace).scaled(offset_s=lk.offset_s, loop=True)
+    down = load_trace(lk.down_trace).scaled(offset_s=lk.offset_s, loop=True)
     return up, down
 
 

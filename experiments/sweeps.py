@@ -336,6 +336,16 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "second and both AdaptSLAM and ORBBuf, choosing among every keyframe not on the "
           "edge, grow a contiguous chain from the start (edge map ends near 42 s of 84 s); "
           "this asks how they compare when candidates are fresh"),
+    Sweep("fig6-inproc", "Ablation (design check): Fig. 6 with the edge and the trace link "
+          "in the device's process instead of the containers",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
+          notes="as fig6 (0.25x playback, the same trace share and stretch), but the edge runs "
+          "in-process behind the in-process trace link (Figs. 2-5's path: no Zenoh, netem or "
+          "containers); the device's ORB front end is read from the cache. This asks whether "
+          "Fig. 6's errors, 2-10x Fig. 2's on V102, come from the testbed path or from the "
+          "policies at this keyframe density"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,

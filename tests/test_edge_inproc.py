@@ -292,3 +292,21 @@ def test_slow_downlink_carries_one_map_at_a_time() -> None:
     # measured: 115 downlinks for 19 versions before, 55 now
     assert snap["downlinks"] <= 3 * snap["versions"], (snap["downlinks"], snap["versions"])
     assert link.edge.maps["dev0"].down_rtt_s is not None
+
+
+@pytest.mark.parametrize("time_scale", [1.0, 0.25])
+def test_inproc_link_carries_the_compose_bytes_per_sequence_second(time_scale: float) -> None:
+    """The in-process link runs on the sequence clock, netem on the wall clock of a sequence
+    played at time_scale s: the bytes of sequence interval [a, b] must be those netem's
+    stretched trace carries in wall interval [a / s, b / s] (fig6-inproc vs fig6)."""
+    from adaptslam.config import load_config
+    from experiments.inproc_edge import load_link_traces
+    from netem.cli import load_link_trace
+
+    cfg = load_config(None, ["link.up_trace=foot1", "link.down_trace=foot1",
+                             f"link.time_scale={time_scale}"])
+    up, _ = load_link_traces(cfg)
+    wall = load_link_trace("foot1", time_scale, 0.0)
+    for a, b in ((0.0, 1.0), (10.0, 37.5), (80.0, 84.0)):
+        assert up.bytes_between(a, b) == pytest.approx(
+            wall.bytes_between(a / time_scale, b / time_scale), rel=1e-9)
