@@ -360,6 +360,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
             **_ba_parts(lm_stats),
             "mean_local": float(np.mean([len(s.local) for s in ran])) if ran else 0,
             "mean_fixed": float(np.mean([len(s.fixed) for s in ran])) if ran else 0,
+            # local BAs whose policy fixed no keyframe (held by its oldest local one alone)
+            "no_fixed": sum(1 for s in ran if not s.fixed),
             "fixed_rules": sorted({s.fixed_rule for s in lm_stats if s.fixed_rule}),
             "error_messages": [s.error for s in lm_stats if s.error][:10],
             **_fusion_summary(lm_stats, graph, cfg.selection.min_covis_weight)},

@@ -308,8 +308,8 @@ def evaluate_run(db: Path, spec: RunSpec, run_dir: Path, seconds: float,
 def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     """Metrics from the device's summary.json (present with or without telemetry.jsonl):
     local_map_latency_ms = mean local-map selection + mean local BA per keyframe (Table I),
-    the run's tracking/keyframe/speed counters and how far edge merges moved the newest
-    keyframe (summary.map_merges.*)."""
+    the run's tracking/keyframe/speed counters, the share of local BAs without a fixed
+    keyframe and how far edge merges moved the newest keyframe (summary.map_merges.*)."""
     import json
 
     p = device_dir / "summary.json"
@@ -337,6 +337,9 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     for k in ("mean_local", "mean_fixed", "errors"):
         if isinstance(lm.get(k), int | float):
             out[f"summary.local_mapping.{k}"] = (float(lm[k]), "")
+    n_ran = (lm.get("ba_ms") or {}).get("n")
+    if isinstance(lm.get("no_fixed"), int | float) and isinstance(n_ran, int | float) and n_ran:
+        out["summary.local_mapping.no_fixed_share"] = (float(lm["no_fixed"]) / n_ran, "")
     mm = s.get("map_merges") if isinstance(s.get("map_merges"), dict) else {}
     for k, unit in (("n", "merges"), ("newest_jump_max_m", "m"), ("newest_jump_sum_m", "m"),
                     ("newest_jump_max_deg", "deg")):

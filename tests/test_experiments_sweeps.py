@@ -305,3 +305,15 @@ def test_merge_jumps_reach_the_archived_metrics(tmp_path: Path) -> None:
     assert m["summary.map_merges.newest_jump_max_deg"] == (0.4, "deg")
     (tmp_path / "summary.json").write_text(json.dumps({"map_merges": None}))
     assert not any(k.startswith("summary.map_merges") for k in runner.summary_metrics(tmp_path))
+
+
+def test_share_of_local_bas_without_anchors(tmp_path: Path) -> None:
+    """local_mapping.no_fixed / the local BAs run → summary.local_mapping.no_fixed_share;
+    absent (older summaries) or with no BA run, no metric."""
+    import json
+
+    for lm, want in (({"no_fixed": 30, "ba_ms": {"n": 120, "mean": 200.0}}, 0.25),
+                     ({"no_fixed": 0, "ba_ms": {"n": 0}}, None), ({"ba_ms": {"n": 5}}, None)):
+        (tmp_path / "summary.json").write_text(json.dumps({"local_mapping": lm}))
+        got = runner.summary_metrics(tmp_path).get("summary.local_mapping.no_fixed_share")
+        assert got == (None if want is None else (want, ""))
