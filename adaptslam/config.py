@@ -59,6 +59,9 @@ class SelectionConfig:
     # K_loc candidates: "covisible" = k's pose-graph neighbours (ORB-SLAM3's local window, the
     # authors' code), anchors = K_g,user minus those; "all" = K \ K_g,user (see LocalMapper)
     local_candidates: str = "covisible"
+    # ablation (not the paper): a local map whose policy fixed no K_g,user keyframe fixes
+    # ORB-SLAM3's covisible keyframes instead, as before the first map download (LocalMapper)
+    fixed_fallback: bool = False
     seed: int = 0                    # seed of the Random policy
 
 

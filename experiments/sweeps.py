@@ -346,6 +346,17 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "containers); the device's ORB front end is read from the cache. This asks whether "
           "Fig. 6's errors, 2-10x Fig. 2's on V102, come from the testbed path or from the "
           "policies at this keyframe density"),
+    Sweep("fig6-inproc-fallback", "Ablation (not in the paper): fig6-inproc with "
+          "selection.fixed_fallback (a local map no edge keyframe touches fixes ORB-SLAM3's "
+          "covisible keyframes)",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
+          overrides=("selection.fixed_fallback=true",),
+          notes="as fig6-inproc; with a 10-40 % upload the anchor pool K_g,user rarely touches "
+          "the local map (fig6: 0.9-2.2 fixed keyframes per local BA, against 7-8 with no edge "
+          "at all), so a local BA is often held by its oldest local keyframe alone. This asks "
+          "whether that starvation is what makes Fig. 6's errors"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,

@@ -39,6 +39,7 @@ from slam.local_ba import (
 )
 from slam.map import Map
 from slam.point_fusion import FusionStats, fuse_keyframe
+from slam.selection.base import with_fixed_fallback
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +74,7 @@ class LocalMapper:
                  on_done: Callable[[LocalMapStats], None] | None = None,
                  imu_edges: bool | None = None, ba_process: bool = False,
                  interrupt: bool = True, fusion: bool = True,
-                 candidate_rule: str = "covisible") -> None:
+                 candidate_rule: str = "covisible", fixed_fallback: bool = False) -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -82,6 +83,7 @@ class LocalMapper:
         self.scale_factor = scale_factor
         self.ba_iterations = ba_iterations
         self.anchor_pool = anchor_pool or (lambda: [])
+        self.fixed_fallback = fixed_fallback    # ablation: slam.selection.base.with_fixed_fallback
         self.on_done = on_done
         self.stats: list[LocalMapStats] = []
         self.errors = 0
@@ -221,6 +223,8 @@ class LocalMapper:
             candidates, anchors = self._candidates(kf_id)
             sel = self.policy.select_local(self.graph, kf_id, candidates, anchors,
                                            self.l_loc, self.l_f)
+            if self.fixed_fallback and anchors:
+                sel = with_fixed_fallback(self.graph, sel, self.l_f)
         t2 = time.perf_counter()
         st.selection_ms = (t2 - t1) * 1e3
         st.local, st.fixed = list(sel.local), list(sel.fixed)

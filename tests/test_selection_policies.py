@@ -279,3 +279,34 @@ def test_upload_schur_reduction_is_exact() -> None:
     finally:
         ad.SCHUR_MIN_BASE = old
     assert picked == plain and sum(sizes[c] for c in picked) <= budget
+
+
+def test_fixed_fallback_when_no_anchor_touches_the_local_map() -> None:
+    """selection.fixed_fallback (ablation): the edge's keyframes (pool = {0}) are far behind the
+    local map of k = 9 in a chain, so every policy but ORB-SLAM3's (whose rule ignores the pool)
+    fixes nothing; the fallback then fixes the
+    ORB-SLAM3 covisible keyframes of that same local map. A selection that fixes a keyframe is
+    left as it is."""
+    from slam.selection.base import FIXED_FALLBACK_SUFFIX, with_fixed_fallback
+    from slam.uncertainty import PoseGraph
+
+    g = PoseGraph(min_covis_weight=1)
+    for i in range(10):
+        g.add_keyframe(i)
+    for i in range(9):
+        g.set_covisibility(i, i + 1, 50)
+        if i + 2 < 10:
+            g.set_covisibility(i, i + 2, 30)
+    for name in POLICY_MODULES:
+        sel = get_policy(name).select_local(g, 9, [7, 8], [0], 2, 2)
+        if name == "orbslam3":      # its rule ignores the pool: nothing to fall back from
+            assert sel.fixed == [6, 5] and with_fixed_fallback(g, sel, 2) is sel
+            continue
+        assert sel.fixed == [], (name, sel.fixed)
+        fb = with_fixed_fallback(g, sel, 2)
+        assert fb.local == sel.local and fb.fixed, name
+        assert fb.fixed_rule == sel.fixed_rule + FIXED_FALLBACK_SUFFIX
+        assert not set(fb.fixed) & set(fb.local) and set(fb.fixed) <= {5, 6}
+        assert fb.unc is not None and fb.stats["n_fixed"] == len(fb.fixed)
+        near = get_policy(name).select_local(g, 9, [7, 8], [6], 2, 2)     # 6 touches 7, 8
+        assert near.fixed == [6] and with_fixed_fallback(g, near, 2) is near

@@ -171,6 +171,25 @@ def covisible_fixed(graph: PoseGraph, local: Sequence[int], pool: Sequence[int] 
     return ranked[:l_f]
 
 
+FIXED_FALLBACK_SUFFIX = "+covisible-fallback"
+
+
+def with_fixed_fallback(graph: PoseGraph, sel: LocalSelection, l_f: int) -> LocalSelection:
+    """Ablation (selection.fixed_fallback, not the paper): `sel` unchanged if it fixes a
+    keyframe; else its local map with ORB-SLAM3's covisible fixed rule over the whole graph
+    (the rule every policy uses before the first map download), `fixed_rule` + the suffix.
+    A local BA without a fixed keyframe is held by its oldest local keyframe alone."""
+    if sel.fixed or l_f <= 0:
+        return sel
+    fixed = covisible_fixed(graph, sel.local, None, l_f)
+    if not fixed:
+        return sel
+    out = finish_local(graph, sel.local[0], sel.local[1:], fixed,
+                       sel.fixed_rule + FIXED_FALLBACK_SUFFIX, sel.stats)
+    out.stats["n_fixed"] = len(fixed)
+    return out
+
+
 def local_unc(graph: PoseGraph, new_kf: int, k_loc: Sequence[int], fixed: Sequence[int]
               ) -> tuple[float | None, dict[str, Any]]:
     """(Unc(K_loc; {k} ∪ K_fixed), stats) — None + stats['disconnected_node'] if singular."""
