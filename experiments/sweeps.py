@@ -99,6 +99,9 @@ class Constraint:
 
 
 UNLIMITED = Constraint("unlimited")
+# Fig. 6 and its variants: the Ghent 4G pedestrian traces foot1, foot3, foot5
+FIG6_TRACES: tuple[Constraint, ...] = tuple(Constraint("trace", trace=t)
+                                            for t in ("foot1", "foot3", "foot5"))
 
 
 @dataclass(frozen=True)
@@ -312,7 +315,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           notes=f"constant link, SLAM share {BANDWIDTH_SHARE}; local map = ORB-SLAM3 default"),
     Sweep("fig6", "Fig. 6: RMS ATE under 4G pedestrian traces (EuRoC V102, testbed)",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          constraints=FIG6_TRACES,
           edge="compose", time_scale=0.25, share=FIG6_SHARE,
           notes="device/netem/edge containers (scripts/run-trace.sh), played at 0.25× real "
           "time with the trace stretched by 4× and its capacity × 0.25 (DESIGN §5) so the "
@@ -329,7 +332,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig6-horizon", "Ablation (not in the paper): Fig. 6 with upload candidates "
           "limited to keyframes of the last 10 s",
           "both", ("V102",), (STEREO,), ("orbbuf", "adaptslam"),
-          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          constraints=FIG6_TRACES,
           edge="compose", time_scale=0.25, share=FIG6_SHARE,
           overrides=("upload.candidate_horizon_s=10",),
           notes="as fig6; at 0.25x playback the device makes about 5 keyframes per sequence "
@@ -339,7 +342,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig6-inproc", "Ablation (design check): Fig. 6 with the edge and the trace link "
           "in the device's process instead of the containers",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          constraints=FIG6_TRACES,
           edge="inproc", time_scale=0.25, share=FIG6_SHARE,
           notes="as fig6 (0.25x playback, the same trace share and stretch), but the edge runs "
           "in-process behind the in-process trace link (Figs. 2-5's path: no Zenoh, netem or "
@@ -350,7 +353,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "selection.fixed_fallback (a local map no edge keyframe touches fixes ORB-SLAM3's "
           "covisible keyframes)",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          constraints=FIG6_TRACES,
           edge="inproc", time_scale=0.25, share=FIG6_SHARE,
           overrides=("selection.fixed_fallback=true",),
           notes="as fig6-inproc; with a 10-40 % upload the anchor pool K_g,user rarely touches "
@@ -360,7 +363,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=tuple(Constraint("trace", trace=t) for t in ("foot1", "foot3", "foot5")),
+          constraints=FIG6_TRACES,
           edge="compose", time_scale=0.25, share=BANDWIDTH_SHARE,
           overrides=("run.paced_mapping=true",),
           notes="as fig6, but the keyframe rule sees local mapping busy for its wall time × 4, "
