@@ -62,6 +62,10 @@ class SelectionConfig:
     # ablation (not the paper): a local map whose policy fixed no K_g,user keyframe fixes
     # ORB-SLAM3's covisible keyframes instead, as before the first map download (LocalMapper)
     fixed_fallback: bool = False
+    # ablation (not the paper): with local_candidates = "covisible", K_fixed is chosen from
+    # K_g,user minus the chosen K_loc ("minus-local": k's neighbours the policy left out of
+    # K_loc may be fixed) instead of K_g,user minus all of k's neighbours (LocalMapper)
+    anchor_pool: Literal["minus-neighbours", "minus-local"] = "minus-neighbours"
     seed: int = 0                    # seed of the Random policy
 
 

@@ -196,7 +196,8 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
                          ba_process=run.local_mapping_thread and run.local_ba_process,
                          fusion=run.point_fusion,
                          candidate_rule=cfg.selection.local_candidates,
-                         fixed_fallback=cfg.selection.fixed_fallback)
+                         fixed_fallback=cfg.selection.fixed_fallback,
+                         anchor_pool_rule=cfg.selection.anchor_pool)
     if run.paced_mapping and run.realtime and 0.0 < cfg.link.time_scale < 1.0:
         mapper.busy_stretch = 1.0 / cfg.link.time_scale
     if run.local_mapping_thread:

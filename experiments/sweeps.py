@@ -360,6 +360,17 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "the local map (fig6: 0.9-2.2 fixed keyframes per local BA, against 7-8 with no edge "
           "at all), so a local BA is often held by its oldest local keyframe alone. This asks "
           "whether that starvation is what makes Fig. 6's errors"),
+    Sweep("fig6-inproc-anchors", "Ablation (not in the paper): fig6-inproc with "
+          "selection.anchor_pool=minus-local (K_fixed from K_g,user minus the chosen K_loc, "
+          "not minus all of k's neighbours)",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=FIG6_TRACES,
+          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
+          overrides=("selection.anchor_pool=minus-local",),
+          notes="as fig6-inproc; the covisible candidate rule makes every neighbour of k a "
+          "K_loc candidate, so an edge keyframe next to k that the policy leaves out of K_loc "
+          "can be neither local nor fixed. This asks whether letting it be fixed (the "
+          "policy's own fixed rule over the wider pool) changes Fig. 6's comparison"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,

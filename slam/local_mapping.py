@@ -39,7 +39,7 @@ from slam.local_ba import (
 )
 from slam.map import Map
 from slam.point_fusion import FusionStats, fuse_keyframe
-from slam.selection.base import with_fixed_fallback
+from slam.selection.base import with_fixed_fallback, with_pool_minus_local
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,8 @@ class LocalMapper:
                  on_done: Callable[[LocalMapStats], None] | None = None,
                  imu_edges: bool | None = None, ba_process: bool = False,
                  interrupt: bool = True, fusion: bool = True,
-                 candidate_rule: str = "covisible", fixed_fallback: bool = False) -> None:
+                 candidate_rule: str = "covisible", fixed_fallback: bool = False,
+                 anchor_pool_rule: str = "minus-neighbours") -> None:
         self.map, self.cam, self.T_B_C = map_, cam, T_B_C
         self.policy, self.graph = policy, graph
         self.l_loc, self.l_f = l_loc, l_f
@@ -84,6 +85,10 @@ class LocalMapper:
         self.ba_iterations = ba_iterations
         self.anchor_pool = anchor_pool or (lambda: [])
         self.fixed_fallback = fixed_fallback    # ablation: slam.selection.base.with_fixed_fallback
+        if anchor_pool_rule not in ("minus-neighbours", "minus-local"):
+            raise ValueError("anchor_pool_rule must be 'minus-neighbours' or 'minus-local', "
+                             f"got {anchor_pool_rule!r}")
+        self.anchor_pool_rule = anchor_pool_rule   # ablation: with_pool_minus_local
         self.on_done = on_done
         self.stats: list[LocalMapStats] = []
         self.errors = 0
@@ -220,9 +225,12 @@ class LocalMapper:
             self.n_skipped += 1
             return st
         with self.graph_lock:
-            candidates, anchors = self._candidates(kf_id)
+            candidates, anchors, pool = self._candidates(kf_id)
             sel = self.policy.select_local(self.graph, kf_id, candidates, anchors,
                                            self.l_loc, self.l_f)
+            if self.anchor_pool_rule == "minus-local" and self.candidate_rule == "covisible" \
+                    and pool:
+                sel = with_pool_minus_local(self.policy, self.graph, sel, pool, self.l_f)
             if self.fixed_fallback and anchors:
                 sel = with_fixed_fallback(self.graph, sel, self.l_f)
         t2 = time.perf_counter()
@@ -244,8 +252,9 @@ class LocalMapper:
             log.warning("local BA on keyframe %s not applied: %s", kf_id, st.ba.extra["rejected"])
         return st
 
-    def _candidates(self, kf_id: int) -> tuple[list[int], list[int]]:
-        """(K_loc candidates, anchor pool) for keyframe kf_id (under graph_lock).
+    def _candidates(self, kf_id: int) -> tuple[list[int], list[int], list[int]]:
+        """(K_loc candidates, anchor pool, K_g,user in the graph) for keyframe kf_id (under
+        graph_lock).
 
         "covisible" (default): the candidates are k's neighbours in the pose graph
         (covisibility ≥ min_covis_weight, IMU edge) — ORB-SLAM3's local window, which is also
@@ -258,12 +267,12 @@ class LocalMapper:
             nbs = self.graph.neighbors(kf_id)
             candidates = [k for k in self.graph.ids() if k in nbs]
             cset = set(candidates)
-            return candidates, [a for a in pool if a not in cset]
+            return candidates, [a for a in pool if a not in cset], pool
         aset = set(pool)
         comp = self.graph.component([kf_id], self.graph.ids())
         candidates = [k for k in self.graph.ids() if k != kf_id and k not in aset
                       and k in comp]
-        return candidates, [a for a in pool if a in comp]
+        return candidates, [a for a in pool if a in comp], pool
 
     def _ba_in_worker(self, local: list[int], fixed: list[int]) -> BAResult:
         """Local BA: extract here, solve in the worker process, apply here."""

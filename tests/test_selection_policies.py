@@ -310,3 +310,109 @@ def test_fixed_fallback_when_no_anchor_touches_the_local_map() -> None:
         assert fb.unc is not None and fb.stats["n_fixed"] == len(fb.fixed)
         near = get_policy(name).select_local(g, 9, [7, 8], [6], 2, 2)     # 6 touches 7, 8
         assert near.fixed == [6] and with_fixed_fallback(g, near, 2) is near
+
+
+def _chain(n: int):
+    """Chain 0..n-1: edges i–i+1 (weight 50) and i–i+2 (weight 30)."""
+    from slam.uncertainty import PoseGraph
+
+    g = PoseGraph(min_covis_weight=1)
+    for i in range(n):
+        g.add_keyframe(i)
+    for i in range(n - 1):
+        g.set_covisibility(i, i + 1, 50)
+        if i + 2 < n:
+            g.set_covisibility(i, i + 2, 30)
+    return g
+
+
+def test_pool_minus_local_lets_a_left_out_neighbour_of_k_be_fixed() -> None:
+    """selection.anchor_pool = "minus-local" (ablation): k = 9's neighbours 7, 8 are both on
+    the edge (K_g,user = 0..8 minus 8, i.e. 0..7), l_loc = 1. With the covisible rule the pool
+    is K_g,user minus k's neighbours (0..6), so 7 cannot be fixed even when K_loc = [8] leaves
+    it out; re-chosen from K_g,user minus K_loc, every policy fixes 7 and 6 (all that touch
+    {9, 8}), keeps its K_loc, and labels the rule."""
+    from slam.selection.base import POOL_MINUS_LOCAL_SUFFIX, with_pool_minus_local
+
+    g = _chain(10)
+    k_g_user = list(range(8))
+    for name in POLICY_MODULES:
+        if name == "orbslam3":              # its fixed rule ignores the pool
+            continue
+        pol = get_policy(name, SelectionConfig())
+        sel = pol.select_local(g, 9, [7, 8], list(range(7)), 1, 2)
+        out = with_pool_minus_local(pol, g, sel, k_g_user, 2)
+        assert out.local == sel.local, name
+        assert not set(out.fixed) & set(out.local) and set(out.fixed) <= set(k_g_user)
+        if sel.local == [9, 8]:
+            assert sel.fixed == [6], (name, sel.fixed)
+            assert sorted(out.fixed) == [6, 7], (name, out.fixed)
+            assert out.fixed_rule == sel.fixed_rule + POOL_MINUS_LOCAL_SUFFIX
+            assert out.stats["pool_minus_local"] == "applied"
+            assert out.unc is not None and out.unc < sel.unc
+        else:                                   # K_loc = [7]: 7 is local, 5 and 6 fixed
+            assert sorted(out.fixed) == [5, 6], (name, out.fixed)
+
+
+class _ShrinkingPolicy:
+    """A policy that drops a local keyframe when asked again (tests the guard)."""
+
+    name = "shrinking"
+
+    def select_local(self, graph, new_kf, candidates, anchor_pool, l_loc, l_f):
+        from slam.selection.base import covisible_fixed, finish_local
+
+        k_loc = list(candidates)[: max(0, l_loc - 1) if len(candidates) < 3 else l_loc]
+        fixed = covisible_fixed(graph, [new_kf, *k_loc], anchor_pool, l_f)
+        return finish_local(graph, new_kf, k_loc, fixed, "test")
+
+
+def test_pool_minus_local_keeps_the_selection_when_the_policy_changes_k_loc() -> None:
+    from slam.selection.base import with_pool_minus_local
+
+    g = _chain(10)
+    pol = _ShrinkingPolicy()
+    sel = pol.select_local(g, 9, [6, 7, 8], [0, 1, 2, 3, 4, 5], 3, 2)
+    assert sel.local == [9, 6, 7, 8]
+    out = with_pool_minus_local(pol, g, sel, list(range(9)), 2)     # asks with 3 candidates
+    assert out.local == sel.local and out.stats["pool_minus_local"] == "applied"
+    sel2 = pol.select_local(g, 9, [7, 8], [0, 1, 2, 3, 4, 5], 2, 2)  # first call: [8] dropped
+    out2 = with_pool_minus_local(pol, g, sel2, list(range(9)), 2)
+    assert out2 is sel2 and out2.stats["pool_minus_local"] == "local-changed"
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.tuples(st.integers(5, 9), st.integers(0, 2**31 - 1)), st.integers(1, 3),
+       st.integers(1, 2))
+def test_pool_minus_local_bruteforce_fixes_the_best_anchors(spec, l_loc, l_f) -> None:
+    """BruteForce re-asked with the chosen K_loc fixes the best ≤ l_f anchors of K_g,user
+    minus K_loc (exhaustive reference); every policy keeps the constraints."""
+    from slam.selection.base import with_pool_minus_local
+
+    n, seed = spec
+    g = random_graph(n, seed, extra=0.4)
+    k = n - 1
+    nbs = set(g.neighbors(k))
+    k_g_user = list(range(n - 1))[: n // 2 + 1]                     # the oldest on the edge
+    cands = [c for c in range(n - 1) if c in nbs]
+    pool = [a for a in k_g_user if a not in nbs]
+    for name in POLICY_MODULES:
+        pol = get_policy(name, SelectionConfig())
+        sel = pol.select_local(g, k, cands, pool, l_loc, l_f)
+        out = with_pool_minus_local(pol, g, sel, k_g_user, l_f)
+        assert out.local == sel.local or set(out.local) == set(sel.local)
+        if name != "orbslam3":
+            assert set(out.fixed) <= set(k_g_user) - set(out.local) and len(out.fixed) <= l_f
+        if name != "bruteforce" or out is sel or len(sel.local) < 2:
+            continue
+        wide = [a for a in k_g_user if a not in set(sel.local)]
+        best = min(_unc_or_inf(g, sel.local, list(F)) for r in range(l_f + 1)
+                   for F in itertools.combinations(wide, r))
+        assert _unc_or_inf(g, out.local, out.fixed) == pytest.approx(best, abs=1e-7)
+
+
+def _unc_or_inf(g, local, fixed) -> float:
+    try:
+        return uncertainty(g, list(local[1:]), [local[0], *fixed])
+    except DisconnectedError:
+        return math.inf

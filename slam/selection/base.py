@@ -190,6 +190,36 @@ def with_fixed_fallback(graph: PoseGraph, sel: LocalSelection, l_f: int) -> Loca
     return out
 
 
+POOL_MINUS_LOCAL_SUFFIX = "+pool-minus-local"
+
+
+def with_pool_minus_local(policy: SelectionPolicy, graph: PoseGraph, sel: LocalSelection,
+                          pool: Sequence[int], l_f: int) -> LocalSelection:
+    """Ablation (selection.anchor_pool = "minus-local", not the paper): K_fixed re-chosen by
+    the policy's own fixed rule from `pool` (K_g,user) minus sel's local map, K_loc kept.
+
+    `sel` was chosen with the anchor pool K_g,user minus every neighbour of k (the covisible
+    candidate rule), so a K_g,user neighbour of k that the policy left out of K_loc could not
+    be fixed. The second call of `policy.select_local` gets exactly sel's K_loc as candidates
+    (l_loc = |K_loc|), so every policy keeps that K_loc and only its fixed rule sees the wider
+    pool. If a policy would not keep all of K_loc, `sel` is returned unchanged with
+    stats["pool_minus_local"] = "local-changed"."""
+    new_kf, k_loc = sel.local[0], sel.local[1:]
+    if l_f <= 0 or not k_loc:
+        return sel
+    local_set = set(sel.local)
+    wide = [a for a in pool if a not in local_set]
+    if not wide:
+        return sel
+    out = policy.select_local(graph, new_kf, k_loc, wide, len(k_loc), l_f)
+    if set(out.local) != local_set:
+        sel.stats["pool_minus_local"] = "local-changed"
+        return sel
+    out.fixed_rule += POOL_MINUS_LOCAL_SUFFIX
+    out.stats["pool_minus_local"] = "applied"
+    return out
+
+
 def local_unc(graph: PoseGraph, new_kf: int, k_loc: Sequence[int], fixed: Sequence[int]
               ) -> tuple[float | None, dict[str, Any]]:
     """(Unc(K_loc; {k} ∪ K_fixed), stats) — None + stats['disconnected_node'] if singular."""
