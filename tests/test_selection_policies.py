@@ -281,6 +281,20 @@ def test_upload_schur_reduction_is_exact() -> None:
     assert picked == plain and sum(sizes[c] for c in picked) <= budget
 
 
+def _chain(n: int):
+    """Chain 0..n-1: edges i–i+1 (weight 50) and i–i+2 (weight 30)."""
+    from slam.uncertainty import PoseGraph
+
+    g = PoseGraph(min_covis_weight=1)
+    for i in range(n):
+        g.add_keyframe(i)
+    for i in range(n - 1):
+        g.set_covisibility(i, i + 1, 50)
+        if i + 2 < n:
+            g.set_covisibility(i, i + 2, 30)
+    return g
+
+
 def test_fixed_fallback_when_no_anchor_touches_the_local_map() -> None:
     """selection.fixed_fallback (ablation): the edge's keyframes (pool = {0}) are far behind the
     local map of k = 9 in a chain, so every policy but ORB-SLAM3's (whose rule ignores the pool)
@@ -288,15 +302,8 @@ def test_fixed_fallback_when_no_anchor_touches_the_local_map() -> None:
     ORB-SLAM3 covisible keyframes of that same local map. A selection that fixes a keyframe is
     left as it is."""
     from slam.selection.base import FIXED_FALLBACK_SUFFIX, with_fixed_fallback
-    from slam.uncertainty import PoseGraph
 
-    g = PoseGraph(min_covis_weight=1)
-    for i in range(10):
-        g.add_keyframe(i)
-    for i in range(9):
-        g.set_covisibility(i, i + 1, 50)
-        if i + 2 < 10:
-            g.set_covisibility(i, i + 2, 30)
+    g = _chain(10)
     for name in POLICY_MODULES:
         sel = get_policy(name).select_local(g, 9, [7, 8], [0], 2, 2)
         if name == "orbslam3":      # its rule ignores the pool: nothing to fall back from
@@ -310,20 +317,6 @@ def test_fixed_fallback_when_no_anchor_touches_the_local_map() -> None:
         assert fb.unc is not None and fb.stats["n_fixed"] == len(fb.fixed)
         near = get_policy(name).select_local(g, 9, [7, 8], [6], 2, 2)     # 6 touches 7, 8
         assert near.fixed == [6] and with_fixed_fallback(g, near, 2) is near
-
-
-def _chain(n: int):
-    """Chain 0..n-1: edges i–i+1 (weight 50) and i–i+2 (weight 30)."""
-    from slam.uncertainty import PoseGraph
-
-    g = PoseGraph(min_covis_weight=1)
-    for i in range(n):
-        g.add_keyframe(i)
-    for i in range(n - 1):
-        g.set_covisibility(i, i + 1, 50)
-        if i + 2 < n:
-            g.set_covisibility(i, i + 2, 30)
-    return g
 
 
 def test_pool_minus_local_lets_a_left_out_neighbour_of_k_be_fixed() -> None:
@@ -400,19 +393,12 @@ def test_pool_minus_local_bruteforce_fixes_the_best_anchors(spec, l_loc, l_f) ->
         pol = get_policy(name, SelectionConfig())
         sel = pol.select_local(g, k, cands, pool, l_loc, l_f)
         out = with_pool_minus_local(pol, g, sel, k_g_user, l_f)
-        assert out.local == sel.local or set(out.local) == set(sel.local)
+        assert set(out.local) == set(sel.local)
         if name != "orbslam3":
             assert set(out.fixed) <= set(k_g_user) - set(out.local) and len(out.fixed) <= l_f
         if name != "bruteforce" or out is sel or len(sel.local) < 2:
             continue
         wide = [a for a in k_g_user if a not in set(sel.local)]
-        best = min(_unc_or_inf(g, sel.local, list(F)) for r in range(l_f + 1)
+        best = max(_local_logdet(g, k, sel.local[1:], F) for r in range(l_f + 1)
                    for F in itertools.combinations(wide, r))
-        assert _unc_or_inf(g, out.local, out.fixed) == pytest.approx(best, abs=1e-7)
-
-
-def _unc_or_inf(g, local, fixed) -> float:
-    try:
-        return uncertainty(g, list(local[1:]), [local[0], *fixed])
-    except DisconnectedError:
-        return math.inf
+        assert _local_logdet(g, k, out.local[1:], out.fixed) == pytest.approx(best, abs=1e-7)
