@@ -21,6 +21,7 @@ from adaptslam.paths import atomic_write_text
 from experiments import claims as cl
 from experiments.report_rows import (
     GLOBAL_MAP_SWEEPS,
+    KEEP_UP_MAX_DROPPED,
     UNPINNED,
     canon,
     cell_of,
@@ -28,6 +29,8 @@ from experiments.report_rows import (
     claim_pairs,
     grid_cells,
     grid_specs,
+    judged,
+    kept_up,
     load_rows,
     spec_field,
     sweep_metric,
@@ -86,8 +89,9 @@ def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
 
 
 def _mean_of(rows: list[dict[str, Any]], name: str, digits: int) -> str:
-    """Mean of a per-run metric over the complete runs of a cell ('–' if none has it)."""
-    v = [r["metrics"].get(name) for r in rows if r["status"] == "complete"]
+    """Mean of a per-run metric over the judged runs of a cell (complete, kept up; '–' if none
+    has it)."""
+    v = [r["metrics"].get(name) for r in rows if judged(r)]
     v = [x for x in v if x is not None]
     return f"{np.mean(v):.{digits}f}" if v else "–"
 
@@ -176,10 +180,10 @@ def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str
         cells[(*cell_of(r["spec"], ()), r["spec"]["policy"])].append(r)
     head = f"| sequence | mode | l_loc | constraint | policy | N ok | N failed | mean " \
            f"{what + ' ' if what else ''}[{unit}] | std | 95% CI | tracked | KFs | uploaded " \
-           f"| mean K_loc | LM errors |"
+           f"| mean K_loc | LM errors | N behind (their mean) |"
     if extra:
         head += " device ATE [m] | KFs on edge |"
-    L = [head, "|" + "---|" * (17 if extra else 15)]
+    L = [head, "|" + "---|" * (18 if extra else 16)]
     defined = sweep.expand(trials=1)
     order = {p: i for i, p in enumerate(dict.fromkeys(s.policy for s in defined))}
     # cells in the sweep's own order (e.g. unlimited, 160, 80, 40, 20 Mbit/s), not by text
@@ -191,17 +195,20 @@ def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str
                                             order.get(k[-1], 99))):
         rs = cells[key]
         s = rs[0]["spec"]
-        ok = [float(r["metrics"][metric]) for r in rs if r["status"] == "complete"
+        ok = [float(r["metrics"][metric]) for r in rs if judged(r)
               and r["metrics"].get(metric) is not None]
+        behind = [r for r in rs if r["status"] == "complete" and not kept_up(r)]
         m, sd, lo, hi = cl.mean_std_ci(ok)
         cons = _constraint_label(s["constraint"])
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
-                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
+                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok) - len(behind)} | "
+                 f"{_num(m, d)} | "
                  f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
                  f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
                  f"{_mean_of(rs, 'summary.keyframes', 0)} | "
                  f"{_mean_of(rs, 'summary.kf_uploaded_fraction', 2)} | "
-                 f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} |"
+                 f"{_mean_of(rs, 'summary.local_mapping.mean_local', 1)} | {_lm_errors(rs)} | "
+                 f"{_behind_text(behind, metric, d)} |"
                  + (f" {_mean_of(rs, cl.DEVICE_ATE_METRIC, 4)} | "
                     f"{_mean_of(rs, 'global_map_keyframes', 0)} |" if extra else ""))
         if ok:
@@ -210,6 +217,24 @@ def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str
             if cons not in vals.constraints:
                 vals.constraints.append(cons)
     return L, vals
+
+
+def _behind_text(behind: list[dict[str, Any]], metric: str, digits: int) -> str:
+    """'0', or the count of runs that fell behind the camera and the mean of their metric."""
+    v = [float(r["metrics"][metric]) for r in behind if r["metrics"].get(metric) is not None]
+    return f"{len(behind)} ({_num(float(np.mean(v)), digits)})" if v else str(len(behind))
+
+
+def _keep_up_note(rows: list[dict[str, Any]]) -> list[str]:
+    """The section's count of runs whose device fell behind the camera (keep-up rule)."""
+    done = [r for r in rows if r["status"] == "complete"]
+    behind = [r for r in done if not kept_up(r)]
+    if not behind:
+        return []
+    return [f"**Keep-up rule:** {len(behind)} of {len(done)} complete runs dropped more than "
+            f"{KEEP_UP_MAX_DROPPED:.0%} of the camera's frames (the host was too slow for 1× "
+            "playback). They are counted in `N behind` with their mean, and left out of the "
+            "means, plots and claims.", ""]
 
 
 def _table1_notes(rows: list[dict[str, Any]]) -> list[str]:
@@ -331,7 +356,7 @@ def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[
             "device ATE (fallback)" if fallback else "")
     table, vals = _cell_table(sweep, rows, metric, what,
                               extra=sweep.figure in GLOBAL_MAP_SWEEPS and not fallback)
-    L = [*_section_header(sweep, variant, metric, fallback), *table]
+    L = [*_section_header(sweep, variant, metric, fallback), *_keep_up_note(rows), *table]
     if sweep.figure == "table1":
         L += _table1_notes(rows)
     L += _section_plots(sweep, variant, vals, what, out_dir, img_rel)
@@ -402,7 +427,10 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
     L = [f"# {title}", "", "Generated by `adaptslam paper-report` from the results store; every "
          "number below is a measured run (N = trials that completed). Relative reductions are "
          "1 − mean(ATE AdaptSLAM)/mean(ATE baseline) per cell, averaged over cells as the paper "
-         "does. Verdict rule: " + cl.VERDICT_RULE, ""]
+         "does. Verdict rule: " + cl.VERDICT_RULE + f" Keep-up rule: a run whose paced device "
+         f"dropped more than {KEEP_UP_MAX_DROPPED:.0%} of the camera's frames (the host was "
+         "too slow for 1× playback) is listed in its cell's `N behind` and left out of means, "
+         "plots and claims.", ""]
     if preamble:
         L[2:2] = [preamble.strip(), ""]
     all_claims: list[dict[str, Any]] = []

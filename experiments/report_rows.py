@@ -24,6 +24,9 @@ MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "
 UNPINNED = "unpinned"       # runs stored before code revisions were recorded per sweep run
 LATENCY_PARTS: tuple[str, ...] = ("latency.local_map_selection.mean", "latency.local_ba.mean")
 GLOBAL_MAP_SWEEPS: tuple[str, ...] = ("fig4",)   # the paper reports the edge's global map
+# keep-up rule: a paced device that dropped more than this share of the camera's frames ran on
+# a host too slow for 1x playback; its run is shown but left out of every claim
+KEEP_UP_MAX_DROPPED = 0.10
 
 
 def local_map_latency_ms(metrics: dict[str, float | None]) -> float | None:
@@ -35,6 +38,32 @@ def local_map_latency_ms(metrics: dict[str, float | None]) -> float | None:
         return float(tot)
     parts = [metrics.get(k) for k in LATENCY_PARTS]
     return float(sum(parts)) if all(p is not None for p in parts) else None  # type: ignore[misc]
+
+
+def dropped_share(metrics: dict[str, float | None]) -> float | None:
+    """Share of the camera's frames the paced device dropped because it was behind (0..1):
+    summary.dropped / summary.frames, else over dropped + frames tracked (latency.tracking.n,
+    runs stored before summary.frames was); None when the run recorded neither."""
+    d = metrics.get("summary.dropped")
+    if d is None:
+        return None
+    n = metrics.get("summary.frames")
+    if n is None:
+        tracked = metrics.get("latency.tracking.n")
+        n = None if tracked is None else float(d) + float(tracked)
+    return float(d) / float(n) if n else None
+
+
+def kept_up(row: dict[str, Any]) -> bool:
+    """Whether a run's device kept up with the camera (dropped_share ≤ KEEP_UP_MAX_DROPPED;
+    runs that recorded no drop count are taken as keeping up)."""
+    share = dropped_share(row["metrics"])
+    return share is None or share <= KEEP_UP_MAX_DROPPED
+
+
+def judged(row: dict[str, Any]) -> bool:
+    """Whether a row counts in tables' means and in claims: complete, and its device kept up."""
+    return row["status"] == "complete" and kept_up(row)
 
 
 def load_rows(store: Any) -> list[dict[str, Any]]:
@@ -145,8 +174,8 @@ def _claim_sides(claim: cl.Claim) -> tuple[tuple[tuple[tuple[str, object], ...],
 
 def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None = None
                 ) -> list[tuple[list[float], list[float]]]:
-    """(values A, values B) per cell for `claim` from complete rows, on `metric` (default:
-    claim_metric)."""
+    """(values A, values B) per cell for `claim` from complete rows whose device kept up
+    (judged), on `metric` (default: claim_metric)."""
     metric = metric or claim_metric(claim, rows)
     (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
 
@@ -155,7 +184,7 @@ def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None 
         g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
         for r in rows:
             s = r["spec"]
-            if r["status"] != "complete" or s.get("policy") != policy:
+            if not judged(r) or s.get("policy") != policy:
                 continue
             if any(spec_field(s, k) != v for k, v in select):
                 continue

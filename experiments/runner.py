@@ -327,7 +327,8 @@ def summary_metrics(device_dir: Path) -> dict[str, tuple[float | None, str]]:
     for k, v in (("local_map_selection_ms", sel), ("local_ba_ms", ba)):
         out[f"summary.{k}"] = (None if v is None else float(v), "ms")
     for k, unit in (("tracked_ratio", ""), ("keyframes", "keyframes"), ("fps", "frames/s"),
-                    ("wall_s", "s"), ("dropped", "frames"), ("lost", "frames")):
+                    ("wall_s", "s"), ("dropped", "frames"), ("lost", "frames"),
+                    ("frames", "frames")):
         if isinstance(s.get(k), int | float):
             out[f"summary.{k}"] = (float(s[k]), unit)
     up = uplink_counters(s)
