@@ -371,6 +371,17 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "K_loc candidate, so an edge keyframe next to k that the policy leaves out of K_loc "
           "can be neither local nor fixed. This asks whether letting it be fixed (the "
           "policy's own fixed rule over the wider pool) changes Fig. 6's comparison"),
+    Sweep("fig6-inproc-horizon", "Ablation (not in the paper): fig6-inproc with upload "
+          "candidates limited to keyframes of the last 10 s",
+          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+          constraints=FIG6_TRACES,
+          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
+          overrides=("upload.candidate_horizon_s=10",),
+          notes="as fig6-inproc; V102's covisibility graph has a thin cut at 42 s (4-5 edges "
+          "cross it, against 200-370 elsewhere), and Problem 2's log-det gain of filling a gap "
+          "in the dense first half beats crossing it, so AdaptSLAM's edge map ends at 41 s in "
+          "every in-process run whatever the trace. This asks whether fresh candidates (the "
+          "fig6-horizon rule, in-process, like for like) change Fig. 6's comparison"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
