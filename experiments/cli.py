@@ -11,7 +11,8 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep`, `sweep-budget`, `paper-report` and `loop-audit` commands."""
+    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit` and `upload-replay`
+    commands."""
     from experiments.sweeps import SWEEPS
 
     names = ", ".join(SWEEPS)
@@ -123,6 +124,27 @@ def register(subparsers: Any) -> None:
                      "device and edge-map ATE, dropped frames, keyframes made and acked, "
                      "resends, edge keyframe span, frames > 5 s from the edge map, loops")
     pa.set_defaults(func=_loop_audit)
+
+    pu = subparsers.add_parser(
+        "upload-replay", help="replay the upload policies on a recorded keyframe graph",
+        description=(
+            "Replay Problem 2 (the upload decision) offline on GRAPH, the file `adaptslam run "
+            "--record-graph` writes: keyframes arrive at their recorded times with their final "
+            "covisibility, and every window each policy picks under a budget of --fraction of "
+            "the run's keyframe rate (equal sizes; what is picked is on the edge next window). "
+            "Prints where each policy's edge map ends and how far it trails the device, so the "
+            "upload rule can be studied without tracking, the link or the edge."),
+    )
+    pu.add_argument("graph", type=Path, metavar="GRAPH")
+    pu.add_argument("--fraction", type=float, nargs="+", default=[0.36],
+                    help="budget per window as a share of the keyframe rate (default 0.36, "
+                    "Fig. 6 foot1's uploaded share); several values make several tables")
+    pu.add_argument("--horizon-s", type=float, nargs="+", default=[0.0], metavar="S",
+                    help="candidate horizons in sequence seconds, 0 = none (default 0)")
+    pu.add_argument("--policies", nargs="+",
+                    default=["adaptslam", "orbbuf", "drop_oldest", "random"])
+    pu.add_argument("--window-s", type=float, default=1.0, help="upload window, s (1)")
+    pu.set_defaults(func=_upload_replay)
 
 
 def _db(db: Path | None) -> Path:
@@ -269,6 +291,27 @@ def _paper_report(args: argparse.Namespace) -> int:
     print(f"{res['runs']} sweep runs; report {res['report']}")
     for c in res["claims"]:
         print(f"  [{c['verdict']}] {c['claim']}")
+    return 0
+
+
+def _upload_replay(args: argparse.Namespace) -> int:
+    from experiments.upload_replay import load_stream, markdown, replay
+    from slam.selection import get_policy
+
+    try:
+        stream = load_stream(args.graph)
+    except ValueError as e:
+        print(f"upload-replay: {e}")
+        return 2
+    for f in args.fraction:
+        try:
+            rows = [replay(stream, get_policy(p), fraction=f, window_s=args.window_s,
+                           horizon_s=h or None, name=p)
+                    for h in args.horizon_s for p in args.policies]
+        except ValueError as e:
+            print(f"upload-replay: {e}")
+            return 2
+        print(markdown(rows, f) + "\n")
     return 0
 
 

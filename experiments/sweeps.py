@@ -377,11 +377,12 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           constraints=FIG6_TRACES,
           edge="inproc", time_scale=0.25, share=FIG6_SHARE,
           overrides=("upload.candidate_horizon_s=10",),
-          notes="as fig6-inproc; V102's covisibility graph has a thin cut at 42 s (4-5 edges "
-          "cross it, against 200-370 elsewhere), and Problem 2's log-det gain of filling a gap "
-          "in the dense first half beats crossing it, so AdaptSLAM's edge map ends at 41 s in "
-          "every in-process run whatever the trace. This asks whether fresh candidates (the "
-          "fig6-horizon rule, in-process, like for like) change Fig. 6's comparison"),
+          notes="as fig6-inproc; Problem 2 gives a keyframe with no edge to the edge map no "
+          "gain, so below the keyframe rate AdaptSLAM grows one region from the first keyframe "
+          "that trails the device, and V102's thin covisibility cut at 42 s (4-5 edges cross "
+          "it, 200-370 elsewhere) holds it while gaps behind remain: its edge map ends at 41 s "
+          "in every in-process run (`adaptslam upload-replay` reproduces it). This asks whether "
+          "fresh candidates (fig6-horizon's rule, in-process, like for like) change Fig. 6"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
