@@ -22,6 +22,7 @@ from experiments import claims as cl
 from experiments.report_rows import (
     GLOBAL_MAP_SWEEPS,
     KEEP_UP_MAX_DROPPED,
+    KEEP_UP_SLOW_FACTOR,
     UNPINNED,
     canon,
     cell_of,
@@ -29,8 +30,7 @@ from experiments.report_rows import (
     claim_pairs,
     grid_cells,
     grid_specs,
-    judged,
-    kept_up,
+    host_starved,
     load_rows,
     spec_field,
     sweep_metric,
@@ -89,9 +89,8 @@ def sequence_kinds(names: Iterable[str]) -> dict[str, str]:
 
 
 def _mean_of(rows: list[dict[str, Any]], name: str, digits: int) -> str:
-    """Mean of a per-run metric over the judged runs of a cell (complete, kept up; '–' if none
-    has it)."""
-    v = [r["metrics"].get(name) for r in rows if judged(r)]
+    """Mean of a per-run metric over the complete runs of a cell ('–' if none has it)."""
+    v = [r["metrics"].get(name) for r in rows if r["status"] == "complete"]
     v = [x for x in v if x is not None]
     return f"{np.mean(v):.{digits}f}" if v else "–"
 
@@ -171,9 +170,10 @@ class _CellValues:
 
 
 def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str,
-                extra: bool) -> tuple[list[str], _CellValues]:
+                extra: bool, starved: set[str]) -> tuple[list[str], _CellValues]:
     """One table row per (cell, policy) in the sweep's own order, and the values it shows.
-    `extra`: add the device ATE and edge-map size (global-map sweeps)."""
+    `extra`: add the device ATE and edge-map size (global-map sweeps). Runs in `starved`
+    (host_starved) are counted apart and left out of every other column."""
     unit = "ms" if sweep.figure == "table1" else "m"
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
@@ -193,15 +193,15 @@ def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str
     d = 1 if unit == "ms" else 4
     for key in sorted(cells, key=lambda k: (cell_order.get(k[:-1], len(cell_order)), k[:-1],
                                             order.get(k[-1], 99))):
-        rs = cells[key]
-        s = rs[0]["spec"]
-        ok = [float(r["metrics"][metric]) for r in rs if judged(r)
+        behind = [r for r in cells[key] if r["run_id"] in starved]
+        rs = [r for r in cells[key] if r["run_id"] not in starved]
+        s = cells[key][0]["spec"]
+        ok = [float(r["metrics"][metric]) for r in rs if r["status"] == "complete"
               and r["metrics"].get(metric) is not None]
-        behind = [r for r in rs if r["status"] == "complete" and not kept_up(r)]
         m, sd, lo, hi = cl.mean_std_ci(ok)
         cons = _constraint_label(s["constraint"])
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
-                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok) - len(behind)} | "
+                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | "
                  f"{_num(m, d)} | "
                  f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
                  f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
@@ -225,16 +225,17 @@ def _behind_text(behind: list[dict[str, Any]], metric: str, digits: int) -> str:
     return f"{len(behind)} ({_num(float(np.mean(v)), digits)})" if v else str(len(behind))
 
 
-def _keep_up_note(rows: list[dict[str, Any]]) -> list[str]:
-    """The section's count of runs whose device fell behind the camera (keep-up rule)."""
-    done = [r for r in rows if r["status"] == "complete"]
-    behind = [r for r in done if not kept_up(r)]
-    if not behind:
+def _keep_up_note(rows: list[dict[str, Any]], starved: set[str]) -> list[str]:
+    """The section's count of runs whose host was too slow for 1× playback (keep-up rule)."""
+    if not starved:
         return []
-    return [f"**Keep-up rule:** {len(behind)} of {len(done)} complete runs dropped more than "
-            f"{KEEP_UP_MAX_DROPPED:.0%} of the camera's frames (the host was too slow for 1× "
-            "playback). They are counted in `N behind` with their mean, and left out of the "
-            "means, plots and claims.", ""]
+    done = sum(1 for r in rows if r["status"] == "complete")
+    return [f"**Keep-up rule:** {len(starved)} of {done} complete runs dropped more than "
+            f"{KEEP_UP_MAX_DROPPED:.0%} of the camera's frames while tracking more than "
+            f"{KEEP_UP_SLOW_FACTOR:g}× slower per frame than the median of this section's runs "
+            "on their sequence and mode: the host was too slow for 1× playback. They are "
+            "counted in `N behind` with their mean, and left out of the means, plots and "
+            "claims.", ""]
 
 
 def _table1_notes(rows: list[dict[str, Any]]) -> list[str]:
@@ -351,17 +352,21 @@ def _failures_and_timing(rows: list[dict[str, Any]]) -> list[str]:
 def _sweep_section(sweep: Sweep, variant: tuple[Any, Any, str], rows: list[dict[str, Any]],
                    out_dir: Path, img_rel: str) -> tuple[list[str], list[dict[str, Any]]]:
     """One report section: the runs of `sweep` at one variant (max_frames, edge, code rev)."""
-    metric, fallback = sweep_metric(sweep, rows)
+    starved = host_starved(rows)
+    kept = [r for r in rows if r["run_id"] not in starved]
+    metric, fallback = sweep_metric(sweep, kept)
     what = ("global-map ATE" if metric == cl.GLOBAL_MAP_METRIC else
             "device ATE (fallback)" if fallback else "")
     table, vals = _cell_table(sweep, rows, metric, what,
-                              extra=sweep.figure in GLOBAL_MAP_SWEEPS and not fallback)
-    L = [*_section_header(sweep, variant, metric, fallback), *_keep_up_note(rows), *table]
+                              extra=sweep.figure in GLOBAL_MAP_SWEEPS and not fallback,
+                              starved=starved)
+    L = [*_section_header(sweep, variant, metric, fallback), *_keep_up_note(rows, starved),
+         *table]
     if sweep.figure == "table1":
-        L += _table1_notes(rows)
+        L += _table1_notes(kept)
     L += _section_plots(sweep, variant, vals, what, out_dir, img_rel)
     L += _audit_section(rows)
-    claims, results = _claims_table(sweep, variant, rows)
+    claims, results = _claims_table(sweep, variant, kept)
     L += claims + _failures_and_timing(rows)
     return [*L, ""], results
 
@@ -428,9 +433,10 @@ def write_paper_report(store: Any, out_dir: Path, sweeps: Iterable[str] | None =
          "number below is a measured run (N = trials that completed). Relative reductions are "
          "1 − mean(ATE AdaptSLAM)/mean(ATE baseline) per cell, averaged over cells as the paper "
          "does. Verdict rule: " + cl.VERDICT_RULE + f" Keep-up rule: a run whose paced device "
-         f"dropped more than {KEEP_UP_MAX_DROPPED:.0%} of the camera's frames (the host was "
-         "too slow for 1× playback) is listed in its cell's `N behind` and left out of means, "
-         "plots and claims.", ""]
+         f"dropped more than {KEEP_UP_MAX_DROPPED:.0%} of the camera's frames while tracking "
+         f"more than {KEEP_UP_SLOW_FACTOR:g}× slower than its section's median on that "
+         "sequence and mode (the host was too slow for 1× playback) is listed in its cell's "
+         "`N behind` and left out of means, plots and claims.", ""]
     if preamble:
         L[2:2] = [preamble.strip(), ""]
     all_claims: list[dict[str, Any]] = []

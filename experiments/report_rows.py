@@ -24,9 +24,13 @@ MATCH_FIELDS: tuple[str, ...] = ("sequence", "mode", "policy", "local_policy", "
 UNPINNED = "unpinned"       # runs stored before code revisions were recorded per sweep run
 LATENCY_PARTS: tuple[str, ...] = ("latency.local_map_selection.mean", "latency.local_ba.mean")
 GLOBAL_MAP_SWEEPS: tuple[str, ...] = ("fig4",)   # the paper reports the edge's global map
-# keep-up rule: a paced device that dropped more than this share of the camera's frames ran on
-# a host too slow for 1x playback; its run is shown but left out of every claim
+# keep-up rule: a run whose paced device dropped more than KEEP_UP_MAX_DROPPED of the camera's
+# frames AND tracked more than KEEP_UP_SLOW_FACTOR × slower per frame than the median of its
+# section's runs on the same sequence and mode ran on a host too slow for 1× playback (the
+# same code does the same work per frame); it is shown but left out of means and claims
 KEEP_UP_MAX_DROPPED = 0.10
+KEEP_UP_SLOW_FACTOR = 1.5
+TRACKING_METRIC = "latency.tracking.mean"
 
 
 def local_map_latency_ms(metrics: dict[str, float | None]) -> float | None:
@@ -54,16 +58,25 @@ def dropped_share(metrics: dict[str, float | None]) -> float | None:
     return float(d) / float(n) if n else None
 
 
-def kept_up(row: dict[str, Any]) -> bool:
-    """Whether a run's device kept up with the camera (dropped_share ≤ KEEP_UP_MAX_DROPPED;
-    runs that recorded no drop count are taken as keeping up)."""
-    share = dropped_share(row["metrics"])
-    return share is None or share <= KEEP_UP_MAX_DROPPED
-
-
-def judged(row: dict[str, Any]) -> bool:
-    """Whether a row counts in tables' means and in claims: complete, and its device kept up."""
-    return row["status"] == "complete" and kept_up(row)
+def host_starved(rows: Iterable[dict[str, Any]]) -> set[str]:
+    """run_ids of the complete rows whose device fell behind because the host was slow (the
+    keep-up rule above). Both signs are needed: on TUM-VI's room1 the device drops 6-17 % of
+    the frames at normal tracking speed on every host, which is the device's own pace, not
+    the host's; a slow host shows as tracking slower than the run's peers."""
+    done = [r for r in rows if r["status"] == "complete"
+            and r["metrics"].get(TRACKING_METRIC) is not None]
+    peers: dict[tuple[Any, Any], list[float]] = defaultdict(list)
+    for r in done:
+        peers[(r["spec"].get("sequence"), r["spec"].get("mode"))].append(
+            float(r["metrics"][TRACKING_METRIC]))
+    out = set()
+    for r in done:
+        share = dropped_share(r["metrics"])
+        med = float(np.median(peers[(r["spec"].get("sequence"), r["spec"].get("mode"))]))
+        if share is not None and share > KEEP_UP_MAX_DROPPED and \
+                float(r["metrics"][TRACKING_METRIC]) > KEEP_UP_SLOW_FACTOR * med:
+            out.add(str(r["run_id"]))
+    return out
 
 
 def load_rows(store: Any) -> list[dict[str, Any]]:
@@ -174,8 +187,8 @@ def _claim_sides(claim: cl.Claim) -> tuple[tuple[tuple[tuple[str, object], ...],
 
 def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None = None
                 ) -> list[tuple[list[float], list[float]]]:
-    """(values A, values B) per cell for `claim` from complete rows whose device kept up
-    (judged), on `metric` (default: claim_metric)."""
+    """(values A, values B) per cell for `claim` from complete rows, on `metric` (default:
+    claim_metric). Callers leave host-starved rows out first (host_starved)."""
     metric = metric or claim_metric(claim, rows)
     (sel_a, pol_a), (sel_b, pol_b), drop = _claim_sides(claim)
 
@@ -184,7 +197,7 @@ def claim_pairs(claim: cl.Claim, rows: list[dict[str, Any]], metric: str | None 
         g: dict[tuple[Any, ...], list[float]] = defaultdict(list)
         for r in rows:
             s = r["spec"]
-            if not judged(r) or s.get("policy") != policy:
+            if r["status"] != "complete" or s.get("policy") != policy:
                 continue
             if any(spec_field(s, k) != v for k, v in select):
                 continue

@@ -292,11 +292,13 @@ def test_an_ablation_is_judged_only_on_the_claims_its_grid_holds(tmp_path: Path)
     assert abs(c["ours"] - 0.5) < 0.01 and c["verdict"] != "insufficient data"
 
 
-def test_runs_whose_device_fell_behind_are_shown_but_not_judged(tmp_path: Path) -> None:
+def test_runs_whose_host_was_too_slow_are_shown_but_not_judged(tmp_path: Path) -> None:
     """Keep-up rule: fig6-paced at 3 trials, AdaptSLAM 0.05 m vs 0.1 m, but trial 3's
-    AdaptSLAM runs dropped 30 % of their frames and scored 1.0 m. The claims read 50 % on the
-    two trials that kept up (min N 2), the table counts the third in `N behind` with its mean,
-    and the section says how many runs fell behind. A run at exactly 10 % still counts."""
+    AdaptSLAM runs dropped 30 % of their frames at 45 ms per frame (peers 20 ms) and scored
+    1.0 m. The claims read 50 % on the two trials that kept up (min N 2), the table counts the
+    third in `N behind` with its mean, and the section says how many runs fell behind. Trial
+    2 dropped 25 % at the peers' tracking speed (the device's own pace, as on room1): it
+    counts, and so does a slow run that dropped nothing."""
     db = tmp_path / "r.sqlite"
     with ResultsStore(db) as st:
         for s in get_sweep("fig6-paced").expand(trials=3):
@@ -304,23 +306,24 @@ def test_runs_whose_device_fell_behind_are_shown_but_not_judged(tmp_path: Path) 
                               "code_rev": "a1b2c3d"})
             slow = s.policy == "adaptslam" and s.seed == 2
             v = 1.0 if slow else (0.05 if s.policy == "adaptslam" else 0.1)
-            dropped = 300.0 if slow else 100.0 * (s.seed == 1)
+            dropped = 300.0 if slow else 250.0 * (s.seed == 1)
+            track = 45.0 if slow or (s.policy == "orbbuf" and s.seed == 0) else 20.0
             st.add_metrics(rid, {"ate_rmse": (v * (1 + 0.01 * s.seed), "m"),
                                  "summary.dropped": (dropped, "frames"),
-                                 "summary.frames": (1000.0, "frames")})
+                                 "summary.frames": (1000.0, "frames"),
+                                 "latency.tracking.mean": (track, "ms")})
     res = write_paper_report(db, tmp_path / "p", sweeps=["fig6-paced"])
     assert len(res["claims"]) == 3
     assert all(abs(c["ours"] - 0.5) < 0.01 and c["min_trials"] == 2 for c in res["claims"])
     md = Path(res["report"]).read_text()
     assert "**Keep-up rule:** 3 of 36 complete runs dropped more than 10%" in md
     assert "| foot1 | adaptslam | 2 | 0 | 0.0503 |" in md and "| 1 (1.0200) |" in md
+    assert "| foot1 | orbbuf | 3 | 0 |" in md
 
 
 def test_dropped_share_without_a_frame_count_uses_the_tracked_frames() -> None:
-    from experiments.report_rows import dropped_share, kept_up
+    from experiments.report_rows import dropped_share
 
     assert dropped_share({"summary.dropped": 50.0, "summary.frames": 1000.0}) == 0.05
     assert dropped_share({"summary.dropped": 200.0, "latency.tracking.n": 800.0}) == 0.2
     assert dropped_share({"latency.tracking.n": 800.0}) is None
-    assert not kept_up({"metrics": {"summary.dropped": 200.0, "latency.tracking.n": 800.0}})
-    assert kept_up({"metrics": {}})
