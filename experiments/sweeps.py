@@ -379,9 +379,10 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           overrides=("upload.candidate_horizon_s=10",),
           notes="as fig6-inproc; Problem 2 gives a keyframe with no edge to the edge map no "
           "gain, so below the keyframe rate AdaptSLAM grows one region from the first keyframe "
-          "that trails the device, and V102's thin covisibility cut at 42 s (4-5 edges cross "
-          "it, 200-370 elsewhere) holds it while gaps behind remain: its edge map ends at 41 s "
-          "in every in-process run (`adaptslam upload-replay` reproduces it). This asks whether "
+          "that trails the device, and V102's thin covisibility cut at 41-46 s (4-19 edges "
+          "cross it, 200-370 at 30-38 s) holds it while gaps behind remain: its edge map "
+          "ends at 41 s in every in-process run (`adaptslam upload-replay` reproduces it). "
+          "This asks whether "
           "fresh candidates (fig6-horizon's rule, in-process, like for like) change Fig. 6"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
