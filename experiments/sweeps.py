@@ -282,6 +282,13 @@ class Sweep:
 IMU_NOISE_SCALES: tuple[float, ...] = (3.0, 10.0, 30.0, 100.0, 300.0)
 
 
+def _fig6_inproc_ablation(name: str, title: str, override: str, notes: str) -> Sweep:
+    """fig6-inproc's grid (V102, the three traces, 0.25x, in-process edge) with one override."""
+    return Sweep(name, title, "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
+                 constraints=FIG6_TRACES, edge="inproc", time_scale=0.25, share=FIG6_SHARE,
+                 overrides=(override,), notes=notes)
+
+
 def _imu_noise_ablation(fig: str, k: float) -> Sweep:
     """`fig`'s VI cells with run.imu_noise_scale = k (sweep `<fig>-vi-noise<k>`)."""
     base = {"fig2": ("local", (), "local map bounded, every keyframe uploaded over an "
@@ -349,41 +356,32 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "containers); the device's ORB front end is read from the cache. This asks whether "
           "Fig. 6's errors, 2-10x Fig. 2's on V102, come from the testbed path or from the "
           "policies at this keyframe density"),
-    Sweep("fig6-inproc-fallback", "Ablation (not in the paper): fig6-inproc with "
+    _fig6_inproc_ablation("fig6-inproc-fallback", "Ablation (not in the paper): fig6-inproc with "
           "selection.fixed_fallback (a local map no edge keyframe touches fixes ORB-SLAM3's "
           "covisible keyframes)",
-          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=FIG6_TRACES,
-          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
-          overrides=("selection.fixed_fallback=true",),
-          notes="as fig6-inproc; with a 10-40 % upload the anchor pool K_g,user rarely touches "
+          "selection.fixed_fallback=true",
+          "as fig6-inproc; with a 10-40 % upload the anchor pool K_g,user rarely touches "
           "the local map (fig6: 0.9-2.2 fixed keyframes per local BA, against 7-8 with no edge "
           "at all), so a local BA is often held by its oldest local keyframe alone. This asks "
           "whether that starvation is what makes Fig. 6's errors"),
-    Sweep("fig6-inproc-anchors", "Ablation (not in the paper): fig6-inproc with "
+    _fig6_inproc_ablation("fig6-inproc-anchors", "Ablation (not in the paper): fig6-inproc with "
           "selection.anchor_pool=minus-local (K_fixed from K_g,user minus the chosen K_loc, "
           "not minus all of k's neighbours)",
-          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=FIG6_TRACES,
-          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
-          overrides=("selection.anchor_pool=minus-local",),
-          notes="as fig6-inproc; the covisible candidate rule makes every neighbour of k a "
+          "selection.anchor_pool=minus-local",
+          "as fig6-inproc; the covisible candidate rule makes every neighbour of k a "
           "K_loc candidate, so an edge keyframe next to k that the policy leaves out of K_loc "
           "can be neither local nor fixed. This asks whether letting it be fixed (the "
           "policy's own fixed rule over the wider pool) changes Fig. 6's comparison"),
-    Sweep("fig6-inproc-horizon", "Ablation (not in the paper): fig6-inproc with upload "
-          "candidates limited to keyframes of the last 10 s",
-          "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
-          constraints=FIG6_TRACES,
-          edge="inproc", time_scale=0.25, share=FIG6_SHARE,
-          overrides=("upload.candidate_horizon_s=10",),
-          notes="as fig6-inproc; Problem 2 gives a keyframe with no edge to the edge map no "
+    _fig6_inproc_ablation("fig6-inproc-horizon", "Ablation (not in the paper): fig6-inproc "
+          "with upload candidates limited to keyframes of the last 10 s",
+          "upload.candidate_horizon_s=10",
+          "as fig6-inproc; Problem 2 gives a keyframe with no edge to the edge map no "
           "gain, so below the keyframe rate AdaptSLAM grows one region from the first keyframe "
           "that trails the device, and V102's thin covisibility cut at 41-46 s (4-19 edges "
           "cross it, 200-370 at 30-38 s) holds it while gaps behind remain: its edge map "
           "ends at 41 s in every in-process run (`adaptslam upload-replay` reproduces it). "
-          "This asks whether "
-          "fresh candidates (fig6-horizon's rule, in-process, like for like) change Fig. 6"),
+          "This asks whether fresh candidates (fig6-horizon's rule, in-process, like for "
+          "like) change Fig. 6"),
     Sweep("fig6-paced", "Ablation (design check): Fig. 6 with local mapping paced to a 1× "
           "device (run.paced_mapping) and Fig. 5's share",
           "both", ("V102",), (STEREO,), BANDWIDTH_POLICIES,
