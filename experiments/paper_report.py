@@ -201,8 +201,7 @@ def _cell_table(sweep: Sweep, rows: list[dict[str, Any]], metric: str, what: str
         m, sd, lo, hi = cl.mean_std_ci(ok)
         cons = _constraint_label(s["constraint"])
         L.append(f"| {s['sequence']} | {s['mode']} | {s.get('l_loc') or '–'} | {cons} | "
-                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | "
-                 f"{_num(m, d)} | "
+                 f"{s['policy']} | {len(ok)} | {len(rs) - len(ok)} | {_num(m, d)} | "
                  f"{_num(sd, d)} | [{_num(lo, d)}, {_num(hi, d)}] | "
                  f"{_mean_of(rs, 'summary.tracked_ratio', 3)} | "
                  f"{_mean_of(rs, 'summary.keyframes', 0)} | "

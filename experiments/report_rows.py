@@ -65,16 +65,18 @@ def host_starved(rows: Iterable[dict[str, Any]]) -> set[str]:
     the host's; a slow host shows as tracking slower than the run's peers."""
     done = [r for r in rows if r["status"] == "complete"
             and r["metrics"].get(TRACKING_METRIC) is not None]
+    def peer_key(r: dict[str, Any]) -> tuple[Any, Any]:
+        return r["spec"].get("sequence"), r["spec"].get("mode")
+
     peers: dict[tuple[Any, Any], list[float]] = defaultdict(list)
     for r in done:
-        peers[(r["spec"].get("sequence"), r["spec"].get("mode"))].append(
-            float(r["metrics"][TRACKING_METRIC]))
+        peers[peer_key(r)].append(float(r["metrics"][TRACKING_METRIC]))
+    median = {k: float(np.median(v)) for k, v in peers.items()}
     out = set()
     for r in done:
         share = dropped_share(r["metrics"])
-        med = float(np.median(peers[(r["spec"].get("sequence"), r["spec"].get("mode"))]))
         if share is not None and share > KEEP_UP_MAX_DROPPED and \
-                float(r["metrics"][TRACKING_METRIC]) > KEEP_UP_SLOW_FACTOR * med:
+                float(r["metrics"][TRACKING_METRIC]) > KEEP_UP_SLOW_FACTOR * median[peer_key(r)]:
             out.add(str(r["run_id"]))
     return out
 

@@ -14,7 +14,7 @@ the same graph, the same budget, deterministic (Random: its seed). It answers wh
 rule's edge map ends and how far it trails the device. Problem 2's objective gives a keyframe
 with no edge to K_g,edge ∪ K' no gain, so AdaptSLAM grows one connected region from the first
 keyframe; below the keyframe rate that region trails the device further every window, and a
-thin covisibility cut (V102 at 42 s) holds it while gaps behind it remain. Edge weights are
+thin covisibility cut (V102 at 41-46 s) holds it while gaps behind it remain. Edge weights are
 the final graph's (the device's grow while points are fused). No I/O here but `load_stream`.
 """
 
@@ -36,7 +36,7 @@ class KeyframeStream:
     ids: tuple[int, ...]
     t_s: tuple[float, ...]
     edges: dict[tuple[int, int], float]
-    min_weight: float
+    min_weight: int                     # the run's min_covis_weight (shared points)
 
     @property
     def duration_s(self) -> float:
@@ -89,7 +89,7 @@ def stream_from_obj(obj: dict[str, Any], source: str = "graph") -> KeyframeStrea
         if a in seen and b in seen and a != b and w > 0:
             edges[(min(a, b), max(a, b))] = w
     return KeyframeStream(tuple(order), tuple(seen[k] - t0 for k in order), edges,
-                          float(obj.get("min_covis_weight", 1)))
+                          max(1, int(obj.get("min_covis_weight", 1))))
 
 
 def load_stream(path: Path) -> KeyframeStream:
@@ -110,7 +110,8 @@ def replay(stream: KeyframeStream, policy: Any, *, fraction: float, window_s: fl
     n = len(stream.ids)
     rate = n / max(stream.duration_s, window_s)               # keyframes per second
     per_window = fraction * rate * window_s
-    g = PoseGraph(min_covis_weight=1)          # recorded totals enter as covisibility
+    # recorded totals enter as covisibility, kept from the run's threshold on (as on the device)
+    g = PoseGraph(min_covis_weight=stream.min_weight)
     nbrs: dict[int, dict[int, float]] = {}
     for (a, b), w in stream.edges.items():
         nbrs.setdefault(a, {})[b] = w
@@ -124,7 +125,7 @@ def replay(stream: KeyframeStream, policy: Any, *, fraction: float, window_s: fl
             kid = stream.ids[nxt]
             g.add_keyframe(kid)
             for other, w in nbrs.get(kid, {}).items():
-                if other in g and w >= stream.min_weight:
+                if other in g:
                     g.set_covisibility(kid, other, round(w))
             nxt += 1
         tokens = min(tokens + per_window, per_window + 1.0)
@@ -134,8 +135,8 @@ def replay(stream: KeyframeStream, policy: Any, *, fraction: float, window_s: fl
             picked = policy.select_upload(g, cands, list(on_edge), dict.fromkeys(cands, 1),
                                           float(int(tokens)))
             tokens -= len(picked)
-            on_edge += [k for k in picked if k not in edge_set]
-            edge_set |= set(picked)
+            on_edge += picked                  # candidates: none of them is on the edge yet
+            edge_set.update(picked)
         if nxt:
             newest = max((t_of[k] for k in on_edge), default=0.0)
             trail.append(min(t, stream.duration_s) - newest)
