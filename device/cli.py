@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "--set (the compose testbed passes a sweep's overrides this way)")
     p.add_argument("--record-graph", type=Path, default=None, metavar="FILE",
                    help="write the pose graph (edge list + keyframe stream) as JSON")
+    p.add_argument("--edge-store", type=Path, default=None, metavar="FILE",
+                   help="with --edge inproc: keep the edge's SQLite store (every upload, loop "
+                   "and map version) in FILE, for `adaptslam loop-replay`")
     p.add_argument("--inline-mapping", action="store_true",
                    help="run local mapping inline after each keyframe (deterministic)")
     p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
@@ -89,10 +92,14 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return o
 
 
-def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
-                    imu: Any = None) -> tuple[Any, list[Any]]:
+def build_edge_link(cfg: Any, cam: Any, telemetry: Any, imu: Any = None,
+                    edge_store: Path | None = None) -> tuple[Any, list[Any]]:
     """(EdgeLink or None, resources to close) for cfg.run.edge; `imu`: the ImuCalib that
-    stereo-inertial uploads carry (device.uploader.imu_calib)."""
+    stereo-inertial uploads carry (device.uploader.imu_calib); `edge_store`: the in-process
+    edge's store file (None: in memory)."""
+    if edge_store is not None and cfg.run.edge != "inproc":
+        raise ValueError(f"--edge-store needs run.edge=inproc (run.edge is {cfg.run.edge!r}; "
+                         "a zenoh edge keeps its own store)")
     if cfg.run.edge == "none":
         return None, []
     from device.upload_message import CameraInfo
@@ -102,7 +109,8 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any,
         # the in-process edge lives in experiments/ (device and edge never import each other)
         from experiments.inproc_edge import InProcEdgeLink
 
-        return InProcEdgeLink.from_config(cfg, info, telemetry=telemetry), []
+        return InProcEdgeLink.from_config(cfg, info, telemetry=telemetry,
+                                          store_path=edge_store), []
     from device.uploader import Uploader
     from wire.session import NetemCapacityOracle, open_session
     from wire.transport import ZenohEndpoint
@@ -176,7 +184,7 @@ def _main(args: argparse.Namespace) -> int:
         from slam.imu import GRAVITY
 
         imu = imu_calib(rect.T_B_C0rect, seq.calib.imu, GRAVITY)
-    link, more = build_edge_link(cfg, cam, telemetry, imu)
+    link, more = build_edge_link(cfg, cam, telemetry, imu, args.edge_store)
     closers = more + closers
     try:
         summary = run_device(cfg, out, link, telemetry, sequence=seq,

@@ -34,22 +34,36 @@ STORE_SCHEMA_VERSION = "1"
 class EdgeStore:
     """SQLite store; `path` ':memory:' for an ephemeral one. Thread-safe (one lock)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, read_only: bool = False):
+        """Open (creating it unless `read_only`) the store at `path`. ValueError naming the
+        file for another schema version, or with `read_only` for a file that is no store."""
         self.path = str(path)
-        if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         self._lock = threading.Lock()
-        with self._lock:
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.executescript(SCHEMA)
-            row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
-            if row is None:
-                self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (STORE_SCHEMA_VERSION,))
-            elif row[0] != STORE_SCHEMA_VERSION:
-                raise ValueError(f"{self.path}: edge store schema {row[0]}, "
-                                 f"expected {STORE_SCHEMA_VERSION}")
+        if read_only:
+            uri = Path(self.path).resolve().as_uri() + "?mode=ro"
+            self._db = sqlite3.connect(uri, uri=True, check_same_thread=False)
+            try:
+                row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+            except sqlite3.DatabaseError as e:
+                self._db.close()
+                raise ValueError(f"{self.path}: not an edge store ({e})") from e
+        else:
+            if self.path != ":memory:":
+                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            with self._lock:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.executescript(SCHEMA)
+                row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+                if row is None:
+                    self._db.execute("INSERT INTO meta VALUES ('schema', ?)",
+                                     (STORE_SCHEMA_VERSION,))
+                    row = (STORE_SCHEMA_VERSION,)
+        if row is None or row[0] != STORE_SCHEMA_VERSION:
+            self._db.close()
+            raise ValueError(f"{self.path}: edge store schema {row[0] if row else None}, "
+                             f"expected {STORE_SCHEMA_VERSION}")
 
     def add_keyframe(self, device_id: str, kf_id: int, msg: bytes) -> bool:
         """Insert; False if (device_id, kf_id) is already stored (nothing written)."""

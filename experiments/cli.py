@@ -11,8 +11,8 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit` and `upload-replay`
-    commands."""
+    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit`, `upload-replay` and
+    `loop-replay` commands."""
     from experiments.sweeps import SWEEPS
 
     names = ", ".join(SWEEPS)
@@ -145,6 +145,29 @@ def register(subparsers: Any) -> None:
                     default=["adaptslam", "orbbuf", "drop_oldest", "random"])
     pu.add_argument("--window-s", type=float, default=1.0, help="upload window, s (1)")
     pu.set_defaults(func=_upload_replay)
+
+    pl = subparsers.add_parser(
+        "loop-replay", help="replay the edge's loop closing on kept edge stores vs ground truth",
+        description=(
+            "Feed the keyframe uploads kept in each STORE (`adaptslam run --edge inproc "
+            "--edge-store FILE`, or a compose run's edge store) through a fresh edge map, as "
+            "the edge service does, once per --variant of the edge parameters. Each accepted "
+            "loop is judged by its relative pose against ground truth: wrong when off by more "
+            "than --wrong-m or --wrong-deg. Prints the loop funnel, wrong loops, the worst "
+            "loop error and the edge map's RMS ATE per variant, then the wrong loops."),
+    )
+    pl.add_argument("stores", nargs="+", type=Path, metavar="STORE")
+    pl.add_argument("--sequence", required=True, help="catalogue name of the stores' sequence")
+    pl.add_argument("--device", default=None, help="device id (default: the store's only one)")
+    pl.add_argument("--variant", action="append", default=[], metavar="NAME[:K=V,...]",
+                    help="edge parameters to replay with, e.g. 'strict:map.loop_min_inliers=60'"
+                    " (repeatable; map.* are MapParams). Default: one variant, 'as-is'")
+    pl.add_argument("--wrong-m", type=float, default=0.3, help="wrong loop: error > m (0.3)")
+    pl.add_argument("--wrong-deg", type=float, default=5.0,
+                    help="wrong loop: error > degrees (5)")
+    pl.add_argument("--json", type=Path, default=None, metavar="FILE",
+                    help="also write every row and loop as JSON lines to FILE")
+    pl.set_defaults(func=_loop_replay)
 
 
 def _db(db: Path | None) -> Path:
@@ -312,6 +335,47 @@ def _upload_replay(args: argparse.Namespace) -> int:
             print(f"upload-replay: {e}")
             return 2
         print(markdown(rows, f) + "\n")
+    return 0
+
+
+def _loop_replay(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import asdict
+
+    from device.run import camera_of
+    from experiments import loop_replay as lr
+    from sequences import load_sequence
+
+    try:
+        variants = [lr.parse_variant(v) for v in (args.variant or ["as-is"])]
+        params = [(name, lr.edge_params_with(sets)) for name, sets in variants]
+        uploads = [(s, lr.load_uploads(s, args.device)) for s in args.stores]
+    except ValueError as e:
+        print(f"loop-replay: {e}")
+        return 2
+    seq = load_sequence(args.sequence)
+    T_B_C = camera_of(seq)[1].T_B_C0rect
+    j = lr.Judgement(args.wrong_m, args.wrong_deg)
+    out = args.json.open("w", encoding="utf-8") if args.json else None
+    for store, ups in uploads:
+        rows, wrong = [], []
+        for name, p in params:
+            res = lr.replay(ups, p)
+            loops = lr.judge(res.loops, ups, seq.groundtruth, T_B_C)
+            rows.append(lr.summary_row(name, res, loops,
+                                       lr.edge_map_ate(res, seq.groundtruth, T_B_C), j))
+            table = lr.wrong_table(loops, j)
+            if table:
+                wrong.append(f"Wrong loops, {name}:\n\n{table}")
+            if out is not None:
+                out.write(json.dumps({"store": str(store), **rows[-1], "loops": [
+                    {k: v for k, v in asdict(lc).items() if k != "T_cand_query"}
+                    for lc in loops]}) + "\n")
+        print(lr.markdown(str(store), rows) + "\n")
+        for w in wrong:
+            print(w + "\n")
+    if out is not None:
+        out.close()
     return 0
 
 

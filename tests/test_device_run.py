@@ -152,3 +152,22 @@ def test_realtime_playback_drops_late_frames_and_counts_them(tmp_path: Path) -> 
     assert s["dropped"] > 0
     assert s["processed"] + s["dropped"] + s["bad_frames"] == s["frames"] == 16
     assert s["tracked"] == s["processed"]
+
+
+def test_cli_run_keeps_the_inproc_edge_store(tmp_path: Path, capsys) -> None:
+    from adaptslam.cli import main
+    from experiments.loop_replay import load_uploads
+
+    store = tmp_path / "edge-store.sqlite"
+    rc = main(["run", "--sequence", "euroc-micro", "--max-frames", "30", "--edge", "inproc",
+               "--inline-mapping", "--out", str(tmp_path / "o"), "--edge-store", str(store),
+               "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    ups = load_uploads(store)
+    assert 0 < len(ups) <= s["keyframes"]
+    assert [u.t_ns for u in ups] == sorted(u.t_ns for u in ups)
+    rc = main(["run", "--sequence", "euroc-micro", "--max-frames", "4", "--out",
+               str(tmp_path / "p"), "--edge-store", str(tmp_path / "x.sqlite")])
+    assert rc == 2 and "--edge-store needs run.edge=inproc" in capsys.readouterr().err
+    assert not (tmp_path / "x.sqlite").exists()
