@@ -31,6 +31,11 @@ class MapParams:
 
     loop_min_gap: int = 15        # ignore the last N inserted keyframes as loop candidates
     loop_min_inliers: int = 30
+    # PnP inliers must cover this share of the image (convex hull, smaller of both views;
+    # slam.loop_closure): a loop on one repeated patch fits the patch, not the place. 0.07:
+    # `adaptslam loop-replay` on 10 kept stores (V102, room1) found 14 wrong of 217 verified
+    # loops, 12 of them at spread ≤ 0.061, and no right one below 0.095
+    loop_min_spread: float = 0.07
     loop_top: int = 5
     # a verified loop is only accepted when another loop hypothesis from one of the last
     # `consistency_window` queries agrees with it (the relative pose the two imply between
@@ -63,9 +68,11 @@ class DeviceMap:
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
         self._hyp: list[tuple[LoopCandidate, bool]] = []   # recent hypotheses, (loop, used)
+        self.last_verified: list[LoopCandidate] = []   # PnP-verified for the last insert
         # loop funnel: queries made, candidates retrieved (votes), verified by PnP, accepted
         # by the consistency check (a hypothesis can be accepted by a later query)
-        self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0}
+        self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0,
+                           "rejected_spread": 0}
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self.version = 0
         self.changed_in: dict[int, int] = {}
@@ -119,11 +126,13 @@ class DeviceMap:
             est = self.graph.poses()
             st = self.loop_stats
             st["queries"] += 1
+            self.last_verified = []
             for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
                 st["retrieved"] += 1
                 lc = self._verify(cand, kf, votes)
                 if lc is not None:
                     st["verified"] += 1
+                    self.last_verified.append(lc)
                     found += self._accept_consistent(lc, est)
             st["accepted"] += len(found)
             for lc in found:
@@ -177,10 +186,14 @@ class DeviceMap:
         idx, X = c.points_cam()
         K = np.array([[q.fx, 0, q.cx], [0, q.fy, q.cy], [0, 0, 1.0]])
         res = verify_pnp(q.keypoints, q.descriptors, c.descriptors, idx, X, K,
-                         min_inliers=self.p.loop_min_inliers)
+                         min_inliers=self.p.loop_min_inliers, cand_kp=c.keypoints,
+                         image_wh=(q.width, q.height))
         if res is None:
             return None
-        return LoopCandidate(cand_id, q.kf_id, res[0], res[1], votes)
+        if res[2] < self.p.loop_min_spread:
+            self.loop_stats["rejected_spread"] += 1
+            return None
+        return LoopCandidate(cand_id, q.kf_id, res[0], res[1], votes, res[2])
 
     def add_loop(self, a: int, b: int, T_a_b: np.ndarray) -> None:
         """Add a loop constraint to the graph."""

@@ -362,15 +362,17 @@ def _loop_replay(args: argparse.Namespace) -> int:
         for name, p in params:
             res = lr.replay(ups, p)
             loops = lr.judge(res.loops, ups, seq.groundtruth, T_B_C)
-            rows.append(lr.summary_row(name, res, loops,
+            verified = lr.judge(res.verified, ups, seq.groundtruth, T_B_C)
+            rows.append(lr.summary_row(name, res, loops, verified,
                                        lr.edge_map_ate(res, seq.groundtruth, T_B_C), j))
             table = lr.wrong_table(loops, j)
             if table:
                 wrong.append(f"Wrong loops, {name}:\n\n{table}")
             if out is not None:
-                out.write(json.dumps({"store": str(store), **rows[-1], "loops": [
-                    {k: v for k, v in asdict(lc).items() if k != "T_cand_query"}
-                    for lc in loops]}) + "\n")
+                out.write(json.dumps({"store": str(store), **rows[-1], **{
+                    key: [{k: v for k, v in asdict(lc).items() if k != "T_cand_query"}
+                          for lc in ls] for key, ls in (("loops", loops),
+                                                         ("verified", verified))}}) + "\n")
         print(lr.markdown(str(store), rows) + "\n")
         for w in wrong:
             print(w + "\n")

@@ -29,8 +29,9 @@ from evaluation.ate import PoseArrays, associate, quat_to_rot
 
 @dataclass(frozen=True)
 class ReplayedLoop:
-    """One accepted loop: ids, times (sequence s), inliers, pose error vs ground truth and the
-    correction it implied (metres, degrees); errors are None without ground truth there."""
+    """One loop (accepted, or a PnP-verified hypothesis): ids, times (s from the earliest
+    upload), inliers, the correction it implied and its pose error vs ground truth (metres,
+    degrees; None without ground truth there)."""
 
     cand_id: int
     query_id: int
@@ -39,6 +40,8 @@ class ReplayedLoop:
     inliers: int
     corr_m: float
     corr_deg: float
+    path_m: float                 # the map's path length from candidate to query (estimate)
+    spread: float                 # PnP inliers' image coverage (slam.loop_closure)
     T_cand_query: np.ndarray = field(repr=False, compare=False, default_factory=lambda: np.eye(4))
     err_m: float | None = None
     err_deg: float | None = None
@@ -52,10 +55,12 @@ class ReplayedLoop:
 
 @dataclass
 class ReplayResult:
-    """What one replay produced: the map, its loops in acceptance order, the loop funnel."""
+    """What one replay produced: the map, its loops in acceptance order, every PnP-verified
+    hypothesis (accepted or not), the loop funnel."""
 
     device_map: Any
     loops: list[ReplayedLoop]
+    verified: list[ReplayedLoop]
     loop_stats: dict[str, int]
     seconds: float
 
@@ -70,6 +75,18 @@ def pose_delta(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     """(metres, degrees) of A⁻¹ B for 4×4 poses."""
     D = np.linalg.inv(A) @ B
     return float(np.linalg.norm(D[:3, 3])), rotation_deg(D[:3, :3])
+
+
+def path_length(m: Any, est: dict[int, np.ndarray], a: int, b: int) -> float:
+    """Length (m) of the path through the estimated positions of the map's keyframes taken
+    between keyframes a and b, in keyframe time order."""
+    t_a, t_b = sorted((m.kfs[a].t_ns, m.kfs[b].t_ns))
+    ids = sorted((k for k, kf in m.kfs.items() if t_a <= kf.t_ns <= t_b and k in est),
+                 key=lambda k: m.kfs[k].t_ns)
+    if len(ids) < 2:
+        return 0.0
+    P = np.stack([est[k][:3, 3] for k in ids])
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
 
 
 def load_uploads(store_path: Path, device_id: str | None = None) -> list[Any]:
@@ -111,21 +128,30 @@ def replay(uploads: Sequence[Any], edge_params: Any = None) -> ReplayResult:
     p = edge_params or EdgeParams()
     m = DeviceMap(str(getattr(uploads[0], "device_id", "dev")), p.map) if uploads else None
     loops: list[ReplayedLoop] = []
+    verified: list[ReplayedLoop] = []
+    t0_ns = min((kf.t_ns for kf in uploads), default=0)
     t0 = time.perf_counter()
     for kf in uploads:
         assert m is not None
         found = m.insert(kf)
-        if found:
+        if m.last_verified or found:
             est = m.graph.poses()          # before the loops are optimised in
-            for lc in found:
-                implied = est[lc.cand_id] @ lc.T_cand_query
-                cm, cd = pose_delta(est[lc.query_id], implied)
-                loops.append(ReplayedLoop(lc.cand_id, lc.query_id,
-                                          m.kfs[lc.cand_id].t_ns * 1e-9,
-                                          m.kfs[lc.query_id].t_ns * 1e-9, lc.inliers, cm, cd,
-                                          lc.T_cand_query))
+            verified += [_record(m, est, lc, t0_ns) for lc in m.last_verified]
+            loops += [_record(m, est, lc, t0_ns) for lc in found]
+        m.last_verified = []
         m.optimise(p.loop_iters if found else 1)
-    return ReplayResult(m, loops, dict(m.loop_stats) if m else {}, time.perf_counter() - t0)
+    return ReplayResult(m, loops, verified, dict(m.loop_stats) if m else {},
+                        time.perf_counter() - t0)
+
+
+def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> ReplayedLoop:
+    """A LoopCandidate of map m as a ReplayedLoop, its correction against `est`, times from
+    t0_ns."""
+    cm, cd = pose_delta(est[lc.query_id], est[lc.cand_id] @ lc.T_cand_query)
+    return ReplayedLoop(lc.cand_id, lc.query_id, (m.kfs[lc.cand_id].t_ns - t0_ns) * 1e-9,
+                        (m.kfs[lc.query_id].t_ns - t0_ns) * 1e-9, lc.inliers, cm, cd,
+                        path_length(m, est, lc.cand_id, lc.query_id), lc.spread,
+                        lc.T_cand_query)
 
 
 def _T_w_b(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> dict[int, np.ndarray]:
@@ -191,14 +217,18 @@ class Judgement:
 
 
 def summary_row(name: str, result: ReplayResult, loops: Sequence[ReplayedLoop],
-                ate_m: float | None, j: Judgement = Judgement()) -> dict[str, Any]:
-    """One table row: the variant, the loop funnel, wrong loops, worst error, edge-map ATE."""
+                verified: Sequence[ReplayedLoop], ate_m: float | None,
+                j: Judgement = Judgement()) -> dict[str, Any]:
+    """One table row: the variant, the loop funnel (with the wrong PnP-verified hypotheses),
+    wrong accepted loops, worst error, edge-map ATE (both lists judged)."""
     verdicts = [lc.wrong(j.wrong_m, j.wrong_deg) for lc in loops]
     errs = [(lc.err_m, lc.err_deg) for lc in loops if lc.err_m is not None]
     st = result.loop_stats
     return {"variant": name, "keyframes": len(result.device_map.kfs),
             "queries": st.get("queries", 0), "retrieved": st.get("retrieved", 0),
-            "verified": st.get("verified", 0), "accepted": len(loops),
+            "verified": st.get("verified", 0),
+            "verified_wrong": sum(lc.wrong(j.wrong_m, j.wrong_deg) is True for lc in verified),
+            "accepted": len(loops),
             "wrong": sum(v is True for v in verdicts),
             "unjudged": sum(v is None for v in verdicts),
             "worst_err_m": max((e[0] for e in errs), default=None),
@@ -218,7 +248,7 @@ def markdown(title: str, rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['keyframes']} | {r['queries']} | {r['retrieved']} | "
-            f"{r['verified']} | {r['accepted']} | {r['wrong']}"
+            f"{r['verified']} ({r['verified_wrong']} wrong) | {r['accepted']} | {r['wrong']}"
             f"{' (+' + str(r['unjudged']) + ' unjudged)' if r['unjudged'] else ''} | "
             f"{_f(r['worst_err_m'])} / {_f(r['worst_err_deg'], 1)} | "
             f"{_f(r['edge_map_ate_m'])} | {r['seconds']:.1f} |")
@@ -230,11 +260,13 @@ def wrong_table(loops: Sequence[ReplayedLoop], j: Judgement = Judgement()) -> st
     bad = [lc for lc in loops if lc.wrong(j.wrong_m, j.wrong_deg)]
     if not bad:
         return ""
-    lines = ["| cand → query [s] | inliers | correction [m / °] | error [m / °] |",
-             "|---|---|---|---|"]
+    lines = ["| cand → query [s] | inliers | spread | path [m] | correction [m / °] | "
+             "error [m / °] |", "|---|---|---|---|---|---|"]
     for lc in bad:
         lines.append(f"| {lc.t_cand_s:.1f} → {lc.t_query_s:.1f} | {lc.inliers} | "
-                     f"{lc.corr_m:.2f} / {lc.corr_deg:.1f} | {_f(lc.err_m, 2)} / "
+                     f"{lc.spread:.3f} | "
+                     f"{lc.path_m:.1f} | {lc.corr_m:.2f} / {lc.corr_deg:.1f} | "
+                     f"{_f(lc.err_m, 2)} / "
                      f"{_f(lc.err_deg, 1)} |")
     return "\n".join(lines)
 

@@ -9,6 +9,12 @@ the query's keypoints and the candidate's features that have stereo depth, then
 `cv2.solvePnPRansac` on the candidate's 3D points (candidate camera frame) and the query's 2D
 keypoints (rectified pinhole, no distortion). Accepted when ≥ `min_inliers` inliers.
 The result is T_cand_query (4×4): the query camera pose expressed in the candidate camera frame.
+
+Spread: the share of the image the inliers cover, the area of their convex hull over the
+image's (the smaller of query and candidate). Many inliers packed in a few per cent of the
+image are one textured patch seen twice: a poster, or in the renders one real-image patch
+pasted at two places of the room. Such a PnP solution fits the patch, not the place
+(`experiments.loop_replay` measured it: wrong loops at 1 % spread, right ones at 20–50 %).
 """
 
 from __future__ import annotations
@@ -28,6 +34,15 @@ class LoopCandidate:
     T_cand_query: np.ndarray
     inliers: int
     votes: int
+    spread: float = 1.0       # inliers' convex hull / image area (smaller of the two views)
+
+
+def hull_fraction(px: np.ndarray, width: int, height: int) -> float:
+    """Area of the convex hull of pixel points (n,2) over the image area (0 below 3 points)."""
+    if px.shape[0] < 3:
+        return 0.0
+    hull = cv2.convexHull(np.ascontiguousarray(px, np.float32))
+    return float(cv2.contourArea(hull)) / float(width * height)
 
 
 class LoopDetector:
@@ -85,12 +100,15 @@ class LoopDetector:
 
 def verify_pnp(query_kp: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarray,
                cand_pts_idx: np.ndarray, cand_pts_cam: np.ndarray, K: np.ndarray,
-               ratio: float = 0.8, min_inliers: int = 30, reproj_px: float = 3.0
-               ) -> tuple[np.ndarray, int] | None:
-    """Relative pose T_cand_query (4×4) and inlier count, or None if not verified.
+               ratio: float = 0.8, min_inliers: int = 30, reproj_px: float = 3.0,
+               cand_kp: np.ndarray | None = None, image_wh: tuple[int, int] | None = None
+               ) -> tuple[np.ndarray, int, float] | None:
+    """Relative pose T_cand_query (4×4), inlier count and spread (module doc; 1.0 without
+    `image_wh`), or None if not verified.
 
     cand_pts_idx: indices into cand_desc of features with depth; cand_pts_cam (m,3) their
-    positions in the candidate camera frame (metres). query_kp (n,2) rectified pixels."""
+    positions in the candidate camera frame (metres). query_kp (n,2), cand_kp (all of the
+    candidate's, n_c×2) rectified pixels; image_wh (width, height) pixels."""
     if cand_pts_idx.size < min_inliers or query_desc.shape[0] < min_inliers:
         return None
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -123,7 +141,15 @@ def verify_pnp(query_kp: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarr
     front = proj[:, 2] > 1e-6
     uv = np.full((obj.shape[0], 2), np.inf)
     uv[front] = (proj[front, :2] / proj[front, 2:3]) @ K[:2, :2].T + K[:2, 2]
-    n_in = int(np.sum(np.linalg.norm(uv - img, axis=1) < reproj_px))
+    ok_in = np.linalg.norm(uv - img, axis=1) < reproj_px
+    n_in = int(np.sum(ok_in))
     if n_in < min_inliers:
         return None
-    return np.linalg.inv(T_q_c), n_in
+    spread = 1.0
+    if image_wh is not None:
+        w, h = image_wh
+        spread = hull_fraction(img[ok_in], w, h)
+        if cand_kp is not None:
+            c_px = cand_kp[cand_pts_idx[np.array(ci)]][ok_in]
+            spread = min(spread, hull_fraction(c_px, w, h))
+    return np.linalg.inv(T_q_c), n_in, spread

@@ -85,3 +85,30 @@ def test_a_lone_or_inconsistent_loop_is_not_accepted() -> None:
     assert m._accept_consistent(wrong, est) == []        # disagrees with true1
     got = m._accept_consistent(true2, est)               # agrees with true1: both accepted
     assert {(h.cand_id, h.query_id) for h in got} == {(0, 16), (2, 18)}
+
+
+def test_hull_fraction_measures_image_coverage() -> None:
+    from slam.loop_closure import hull_fraction
+
+    corners = np.array([[0, 0], [752, 0], [752, 480], [0, 480]], np.float32)
+    assert hull_fraction(corners, 752, 480) == 1.0
+    assert hull_fraction(np.array([[0, 0], [10, 10], [20, 20]], np.float32), 752, 480) == 0.0
+    assert hull_fraction(corners[:2], 752, 480) == 0.0
+    patch = np.random.default_rng(0).uniform(100, 175, (120, 2)).astype(np.float32)
+    assert hull_fraction(patch, 752, 480) < 75 * 75 / (752 * 480)
+
+
+def test_loops_covering_too_little_of_the_image_are_rejected_and_counted() -> None:
+    from edge.global_map import MapParams
+
+    msgs = upload_messages()
+    m = DeviceMap("dev0")
+    spreads = []
+    for msg in msgs:
+        m.insert(msg)
+        spreads += [lc.spread for lc in m.last_verified]
+    assert spreads and min(spreads) > 0.1       # euroc-micro's true revisits: wide coverage
+    strict = DeviceMap("dev0", MapParams(loop_min_spread=max(spreads) + 0.01))
+    assert not any(strict.insert(x) for x in msgs)
+    st = strict.loop_stats
+    assert st["verified"] == 0 and st["rejected_spread"] == len(spreads)

@@ -7,6 +7,7 @@ correct against ground truth, and judge a loop whose relative pose is shifted as
 
 from __future__ import annotations
 
+import re
 import sqlite3
 from dataclasses import replace
 from pathlib import Path
@@ -62,8 +63,10 @@ def test_replay_finds_correct_loops_and_removes_drift(store: Path, micro: tuple)
         assert lc.err_m is not None and lc.err_m < 0.15 and lc.err_deg < 3.0
         assert lc.wrong(0.3, 5.0) is False
         assert lc.corr_m > 0.0          # the drift is what the loop claims to remove
-    row = lr.summary_row("as-is", res, loops, lr.edge_map_ate(res, gt, T_B_C))
-    assert row["wrong"] == 0 and row["accepted"] == len(loops)
+    verified = lr.judge(res.verified, ups, gt, T_B_C)
+    assert len(verified) == res.loop_stats["verified"] >= len(loops)
+    row = lr.summary_row("as-is", res, loops, verified, lr.edge_map_ate(res, gt, T_B_C))
+    assert row["wrong"] == 0 == row["verified_wrong"] and row["accepted"] == len(loops)
     off = lr.replay(ups, lr.edge_params_with(["map.detect_loops=false"]))
     assert off.loops == [] and off.loop_stats["queries"] == 0
     ate_off, ate_on = lr.edge_map_ate(off, gt, T_B_C), row["edge_map_ate_m"]
@@ -85,15 +88,15 @@ def test_a_shifted_relative_pose_is_judged_wrong(store: Path, micro: tuple) -> N
 
 
 def test_bad_stores_fail_with_the_file_named(tmp_path: Path, store: Path) -> None:
-    with pytest.raises(ValueError, match="missing.sqlite: no such edge store"):
+    with pytest.raises(ValueError, match=re.escape("missing.sqlite: no such edge store")):
         lr.load_uploads(tmp_path / "missing.sqlite")
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database at all" * 100)
-    with pytest.raises(ValueError, match="junk.sqlite: not an edge store"):
+    with pytest.raises(ValueError, match=re.escape("junk.sqlite: not an edge store")):
         lr.load_uploads(junk)
     other = tmp_path / "other.sqlite"       # a real SQLite file that is no edge store
     sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.commit()
-    with pytest.raises(ValueError, match="other.sqlite: not an edge store"):
+    with pytest.raises(ValueError, match=re.escape("other.sqlite: not an edge store")):
         lr.load_uploads(other)
     tables = [r[0] for r in sqlite3.connect(other).execute(
         "SELECT name FROM sqlite_master WHERE type='table'")]
@@ -101,7 +104,7 @@ def test_bad_stores_fail_with_the_file_named(tmp_path: Path, store: Path) -> Non
     from edge.store import EdgeStore
 
     EdgeStore(tmp_path / "empty.sqlite").close()
-    with pytest.raises(ValueError, match="empty.sqlite: the store holds no keyframes"):
+    with pytest.raises(ValueError, match=re.escape("empty.sqlite: the store holds no keyframes")):
         lr.load_uploads(tmp_path / "empty.sqlite")
     with pytest.raises(ValueError, match="device 'dev9' not among"):
         lr.load_uploads(store, "dev9")
@@ -109,7 +112,8 @@ def test_bad_stores_fail_with_the_file_named(tmp_path: Path, store: Path) -> Non
     s = EdgeStore(corrupt)
     s.add_keyframe("dev0", 1, b"\x93garbage")
     s.close()
-    with pytest.raises(ValueError, match="corrupt.sqlite: upload 0 of dev0 does not decode"):
+    with pytest.raises(ValueError,
+                       match=re.escape("corrupt.sqlite: upload 0 of dev0 does not decode")):
         lr.load_uploads(corrupt)
 
 
@@ -122,13 +126,13 @@ def test_variants_parse_and_bad_values_are_named() -> None:
     assert (p.map.loop_min_inliers, p.loop_iters, p.map.consistency_m) == (60, 3, 1.0)
     with pytest.raises(ValueError, match="empty name"):
         lr.parse_variant(":map.x=1")
-    with pytest.raises(ValueError, match="'map.x' is not KEY=VALUE"):
+    with pytest.raises(ValueError, match=re.escape("'map.x' is not KEY=VALUE")):
         lr.parse_variant("a:map.x")
-    with pytest.raises(ValueError, match="map.nope: no such edge parameter"):
+    with pytest.raises(ValueError, match=re.escape("map.nope: no such edge parameter")):
         lr.edge_params_with(["map.nope=1"])
-    with pytest.raises(ValueError, match="map.loop_min_inliers=6.5: expected int"):
+    with pytest.raises(ValueError, match=re.escape("map.loop_min_inliers=6.5: expected int")):
         lr.edge_params_with(["map.loop_min_inliers=6.5"])
-    with pytest.raises(ValueError, match="map.detect_loops=1: expected bool"):
+    with pytest.raises(ValueError, match=re.escape("map.detect_loops=1: expected bool")):
         lr.edge_params_with(["map.detect_loops=1"])
 
 
