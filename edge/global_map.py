@@ -67,6 +67,7 @@ class DeviceMap:
         self.imu_ignored = 0
         self.detector = LoopDetector()
         self.loops: list[tuple[int, int]] = []
+        self.loop_poses: list[np.ndarray] = []   # T_a_b of each loop (camera frames, m)
         self._hyp: list[tuple[LoopCandidate, bool]] = []   # recent hypotheses, (loop, used)
         self.last_verified: list[LoopCandidate] = []   # PnP-verified for the last insert
         # loop funnel: queries made, candidates retrieved (votes), verified by PnP, accepted
@@ -199,6 +200,7 @@ class DeviceMap:
         """Add a loop constraint to the graph."""
         self.graph.add_loop(a, b, T_a_b)
         self.loops.append((a, b))
+        self.loop_poses.append(np.asarray(T_a_b, np.float64))
 
     def imu_counts(self) -> tuple[int, int, int]:
         """(IMU factors in the graph, IMU deltas refused by it, IMU deltas ignored)."""

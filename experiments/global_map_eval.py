@@ -57,7 +57,7 @@ def write_global_map(out_dir: Path, device_map: Any, T_B_C: np.ndarray,
                             "loops": len(device_map.loops), "version": int(device_map.version),
                             "source": source,
                             "loop_stats": dict(getattr(device_map, "loop_stats", {})),
-                            "loop_t_s": _loop_times(device_map)}
+                            **_loop_records(device_map, T_B_C)}
     if groundtruth is None:
         info["ate_error"] = "no ground truth"
     elif len(ids) < 3:
@@ -70,14 +70,23 @@ def write_global_map(out_dir: Path, device_map: Any, T_B_C: np.ndarray,
     return info
 
 
-def _loop_times(device_map: Any) -> list[list[float]]:
-    """[[t_cand_s, t_query_s]] of the map's loops (sequence seconds), for audits against
-    ground truth (experiments.loop_audit)."""
-    out = []
-    for a, b in device_map.loops:
+def _loop_records(device_map: Any, T_B_C: np.ndarray) -> dict[str, list[list[float]]]:
+    """{loop_t_s: [[t_cand_s, t_query_s]] (sequence seconds), loop_T_b: [T_cand_query in the
+    body frame, 16 floats row-major (T_B_C · T_c · T_C_B)]} of the map's loops, for audits
+    against ground truth (experiments.loop_audit)."""
+    T_BC = np.asarray(T_B_C, np.float64)
+    T_CB = np.linalg.inv(T_BC)
+    poses = getattr(device_map, "loop_poses", [])
+    times, rel = [], []
+    for i, (a, b) in enumerate(device_map.loops):
         ka, kb = device_map.kfs.get(a), device_map.kfs.get(b)
         if ka is not None and kb is not None:
-            out.append([ka.t_ns * 1e-9, kb.t_ns * 1e-9])
+            times.append([ka.t_ns * 1e-9, kb.t_ns * 1e-9])
+            if i < len(poses):
+                rel.append([round(float(x), 7) for x in (T_BC @ poses[i] @ T_CB).ravel()])
+    out = {"loop_t_s": times}
+    if len(rel) == len(times):
+        out["loop_T_b"] = rel
     return out
 
 

@@ -8,6 +8,10 @@ the same). A *revisit query* is a keyframe with at least one earlier revisit par
 keyframes on which an ideal loop detector could close a loop. An accepted loop is *true* when
 its two keyframes satisfy the looser `true_radius_m` / `true_angle_deg` (a loop may link views
 some way apart that still overlap). Times are sequence seconds; poses world ← body (TUM).
+When the run recorded each loop's relative pose (summary `global_map.loop_T_b`, body frame),
+a loop is also judged by that pose: *wrong* when it is off the ground truth's by more than
+`wrong_m` metres or `wrong_deg` degrees, whatever the distance of its keyframes (what pulls a
+map apart; experiments.loop_replay uses the same thresholds, in the camera frame).
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ class AuditParams:
     true_radius_m: float = 2.0
     true_angle_deg: float = 45.0
     max_dt_s: float = 0.02
+    wrong_m: float = 0.3
+    wrong_deg: float = 5.0
 
 
 def _gt_at(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray,
@@ -48,11 +54,13 @@ def _rel_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
 
 
 def audit_loops(gt: PoseArrays, kf_t_s: Sequence[float], loops_t_s: Sequence[Sequence[float]],
-                params: AuditParams | None = None) -> dict[str, Any]:
+                params: AuditParams | None = None,
+                loops_T_b: Sequence[Sequence[float]] | None = None) -> dict[str, Any]:
     """Revisit opportunities among the keyframes at `kf_t_s` and the truth of the loops
     `loops_t_s` ([[t_a, t_b]]): {keyframes, revisit_pairs, revisit_queries, loops, true_loops,
     false_loops, queries_closed, recall (queries_closed / revisit_queries, None if 0),
-    precision (true / loops, None if 0)}."""
+    precision (true / loops, None if 0)}; with `loops_T_b` (each loop's T_a_b, body frame,
+    16 floats) also wrong_loops and worst_loop_err_m / _deg (module doc; None without)."""
     p = params or AuditParams()
     t = np.sort(np.asarray(kf_t_s, np.float64))
     it, P, R = _gt_at(gt, t, p.max_dt_s)
@@ -72,12 +80,42 @@ def audit_loops(gt: PoseArrays, kf_t_s: Sequence[float], loops_t_s: Sequence[Seq
         closed.add(max(ia, ib, key=lambda i: t[i]))
     q_closed = len(closed & set(queries.tolist()))
     n_loops = len(loops_t_s)
-    return {"keyframes": int(n), "revisit_pairs": int(revisit.sum()),
+    by_pose = _pose_judgement(gt, loops_t_s, loops_T_b, p)
+    return {**by_pose, "keyframes": int(n), "revisit_pairs": int(revisit.sum()),
             "revisit_queries": int(queries.size), "loops": int(n_loops),
             "true_loops": int(n_true), "false_loops": int(n_loops - n_true),
             "queries_closed": int(q_closed),
             "recall": q_closed / queries.size if queries.size else None,
             "precision": n_true / n_loops if n_loops else None}
+
+
+def _pose_judgement(gt: PoseArrays, loops_t_s: Sequence[Sequence[float]],
+                    loops_T_b: Sequence[Sequence[float]] | None, p: AuditParams
+                    ) -> dict[str, Any]:
+    """{wrong_loops, worst_loop_err_m, worst_loop_err_deg}: loops judged by relative pose
+    against ground truth (None each without poses or with a count that does not match)."""
+    none = {"wrong_loops": None, "worst_loop_err_m": None, "worst_loop_err_deg": None}
+    if loops_T_b is None or len(loops_T_b) != len(loops_t_s):
+        return none
+    if not loops_t_s:
+        return {"wrong_loops": 0, "worst_loop_err_m": None, "worst_loop_err_deg": None}
+    ts = np.asarray(loops_t_s, np.float64).reshape(-1)
+    i_t, P, R = _gt_at(gt, ts, p.max_dt_s)
+    T_w = {int(i): (R[k], P[k]) for k, i in enumerate(i_t.tolist())}
+    wrong, worst_m, worst_deg = 0, 0.0, 0.0
+    for n, T_flat in enumerate(loops_T_b):
+        a, b = T_w.get(2 * n), T_w.get(2 * n + 1)
+        if a is None or b is None:
+            continue
+        T = np.asarray(T_flat, np.float64).reshape(4, 4)
+        R_gt = a[0].T @ b[0]
+        t_gt = a[0].T @ (b[1] - a[1])
+        err_m = float(np.linalg.norm(T[:3, 3] - t_gt))
+        err_deg = float(_rel_angle_deg(R_gt, T[:3, :3]))
+        wrong += err_m > p.wrong_m or err_deg > p.wrong_deg
+        worst_m, worst_deg = max(worst_m, err_m), max(worst_deg, err_deg)
+    return {"wrong_loops": int(wrong), "worst_loop_err_m": worst_m,
+            "worst_loop_err_deg": worst_deg}
 
 
 def audit_run(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
@@ -100,7 +138,8 @@ def audit_run(run_dir: Any, groundtruth: Any, params: AuditParams | None = None
         raise ValueError(f"{s_path}: global_map.loop_t_s missing (run made before the audit "
                          "fields; rerun it)")
     kf = read_tum(m_path)
-    out = audit_loops(as_pose_arrays(groundtruth), kf.t_s, gm["loop_t_s"], params)
+    out = audit_loops(as_pose_arrays(groundtruth), kf.t_s, gm["loop_t_s"], params,
+                      gm.get("loop_T_b"))
     out["loop_stats"] = gm.get("loop_stats", {})
     traj = d / "trajectory.txt"
     if traj.is_file() and len(kf):
@@ -165,7 +204,7 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     edge's keyframes cover the run (span, frames > 5 s from every edge keyframe), loops."""
     head = ("| run | trace | policy (upload) | device ATE [m] | edge-map ATE [m] | dropped | "
             "keyframes | acked by edge | resent | edge kf span [s] | frames > 5 s | "
-            "revisit queries | loops (true) |")
+            "revisit queries | loops (true; wrong by pose) |")
     lines = [head, "|" + "---|" * head.count(" | ") + "---|"]
     for r in rows:
         c = r.get("coverage") or {}
@@ -179,7 +218,9 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
             f"{_fmt(r.get('edge_map_ate_m'), '.3f')} | {_fmt(r.get('dropped'))} | "
             f"{_fmt(made)} | {_fmt(acked)}{share} | {_fmt(r.get('resent'))} | {span} | "
             + (f"{100 * c['far_frames']:.0f} %" if c else "–")
-            + f" | {r['revisit_queries']} | {r['loops']} ({r['true_loops']}) |")
+            + f" | {r['revisit_queries']} | {r['loops']} ({r['true_loops']}"
+            + ("" if r.get("wrong_loops") is None else f"; {r['wrong_loops']} wrong")
+            + ") |")
     return "\n".join(lines)
 
 

@@ -166,6 +166,8 @@ def test_cli_run_keeps_the_inproc_edge_store(tmp_path: Path, capsys) -> None:
     s = json.loads(capsys.readouterr().out)
     ups = load_uploads(store)
     assert 0 < len(ups) <= s["keyframes"]
+    gm = s["global_map"]                    # each loop's time pair and body-frame pose
+    assert len(gm["loop_T_b"]) == len(gm["loop_t_s"])
     assert [u.t_ns for u in ups] == sorted(u.t_ns for u in ups)
     rc = main(["run", "--sequence", "euroc-micro", "--max-frames", "4", "--out",
                str(tmp_path / "p"), "--edge-store", str(tmp_path / "x.sqlite")])

@@ -135,3 +135,29 @@ def test_stored_audit_travels_in_the_archive_and_reports_without_the_folder(tmp_
                  "source_dir": str(d)})
     assert "1 without a stored audit or run folder here" in "\n".join(
         _audit_section(load_rows(new)))
+
+
+def test_loops_with_recorded_poses_are_judged_by_pose() -> None:
+    """A loop between far views is harmless when its relative pose is right; a loop between
+    near views is wrong when its pose is off by 0.5 m (pose-based, not place-based)."""
+    from evaluation.ate import quat_to_rot
+
+    gt = _two_laps()
+
+    def T_gt(ta: float, tb: float, shift_m: float = 0.0) -> list[float]:
+        ia, ib = round(ta / 0.05), round(tb / 0.05)
+        Ra, Rb = quat_to_rot(gt.q_wxyz[[ia, ib]])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Ra.T @ Rb, Ra.T @ (gt.p[ib] - gt.p[ia])
+        T[1, 3] += shift_m
+        return T.ravel().tolist()
+
+    kf_t = np.round(np.arange(0.0, 40.0, 1.0), 3)
+    loops = [[2.0, 22.0], [5.0, 35.0], [3.0, 23.0]]
+    poses = [T_gt(2.0, 22.0), T_gt(5.0, 35.0), T_gt(3.0, 23.0, shift_m=0.5)]
+    r = audit_loops(gt, kf_t, loops, AuditParams(), poses)
+    assert (r["true_loops"], r["false_loops"]) == (2, 1)       # by place
+    assert r["wrong_loops"] == 1                               # by pose: only the shifted one
+    assert abs(r["worst_loop_err_m"] - 0.5) < 1e-6 and r["worst_loop_err_deg"] < 1e-3
+    assert audit_loops(gt, kf_t, loops, AuditParams())["wrong_loops"] is None
+    assert audit_loops(gt, kf_t, loops, AuditParams(), poses[:2])["wrong_loops"] is None
