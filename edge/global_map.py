@@ -121,13 +121,13 @@ class DeviceMap:
             self.imu_ignored += kf.imu is not None
             g.add_keyframe(kf.kf_id, kf.T_w_c, covis, rel=rel)
         found: list[LoopCandidate] = []
+        self.last_verified = []
         if detect and self.p.detect_loops:
             recent = set(self.graph.ids()[-self.p.loop_min_gap - 1:])
             exclude = recent | set(covis) | {kf.kf_id}
             est = self.graph.poses()
             st = self.loop_stats
             st["queries"] += 1
-            self.last_verified = []
             for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
                 st["retrieved"] += 1
                 lc = self._verify(cand, kf, votes)

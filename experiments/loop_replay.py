@@ -4,7 +4,9 @@
 keyframe upload in arrival order. `replay` feeds them through a fresh `edge.global_map.DeviceMap`
 exactly as `EdgeService` does (insert with loop search, then iSAM2: `loop_iters` iterations
 after a loop, else one), so a change of `MapParams` (loop verification) can be measured on
-the same uploads, without tracking, the link or the device.
+the same uploads, without tracking, the link or the device. Every PnP-verified hypothesis is
+kept too (`ReplayResult.verified`), accepted by the consistency check or not, with its image
+coverage (`spread`, slam.loop_closure), so a threshold can be read off before it is set.
 
 Each accepted loop is judged by its **relative pose**, not by the place: T_cand_query (camera
 of the query in the candidate's camera frame, metres) against the ground truth's
@@ -125,23 +127,22 @@ def replay(uploads: Sequence[Any], edge_params: Any = None) -> ReplayResult:
     from edge.global_map import DeviceMap
     from edge.service import EdgeParams
 
+    if not uploads:
+        raise ValueError("replay: no uploads")
     p = edge_params or EdgeParams()
-    m = DeviceMap(str(getattr(uploads[0], "device_id", "dev")), p.map) if uploads else None
+    m = DeviceMap(str(uploads[0].device_id), p.map)
     loops: list[ReplayedLoop] = []
     verified: list[ReplayedLoop] = []
     t0_ns = min((kf.t_ns for kf in uploads), default=0)
     t0 = time.perf_counter()
     for kf in uploads:
-        assert m is not None
         found = m.insert(kf)
         if m.last_verified or found:
             est = m.graph.poses()          # before the loops are optimised in
             verified += [_record(m, est, lc, t0_ns) for lc in m.last_verified]
             loops += [_record(m, est, lc, t0_ns) for lc in found]
-        m.last_verified = []
         m.optimise(p.loop_iters if found else 1)
-    return ReplayResult(m, loops, verified, dict(m.loop_stats) if m else {},
-                        time.perf_counter() - t0)
+    return ReplayResult(m, loops, verified, dict(m.loop_stats), time.perf_counter() - t0)
 
 
 def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> ReplayedLoop:
