@@ -14,7 +14,8 @@ Spread: the share of the image the inliers cover, the area of their convex hull 
 image's (the smaller of query and candidate). Many inliers packed in a few per cent of the
 image are one textured patch seen twice: a poster, or in the renders one real-image patch
 pasted at two places of the room. Such a PnP solution fits the patch, not the place
-(`experiments.loop_replay` measured it: wrong loops at 1 % spread, right ones at 20–50 %).
+(`experiments.loop_replay` on 14 kept stores: the 9 grossly wrong loops, 1–2.4 m and 17–47°
+off, cover 0.3–6.1 %; right loops 8.9–65 %).
 """
 
 from __future__ import annotations
