@@ -94,6 +94,8 @@ def _pose_judgement(gt: PoseArrays, loops_t_s: Sequence[Sequence[float]],
                     ) -> dict[str, Any]:
     """{wrong_loops, worst_loop_err_m, worst_loop_err_deg}: loops judged by relative pose
     against ground truth (None each without poses or with a count that does not match)."""
+    from experiments.loop_replay import pose_delta
+
     none = {"wrong_loops": None, "worst_loop_err_m": None, "worst_loop_err_deg": None}
     if loops_T_b is None or len(loops_T_b) != len(loops_t_s):
         return none
@@ -107,11 +109,9 @@ def _pose_judgement(gt: PoseArrays, loops_t_s: Sequence[Sequence[float]],
         a, b = T_w.get(2 * n), T_w.get(2 * n + 1)
         if a is None or b is None:
             continue
-        T = np.asarray(T_flat, np.float64).reshape(4, 4)
-        R_gt = a[0].T @ b[0]
-        t_gt = a[0].T @ (b[1] - a[1])
-        err_m = float(np.linalg.norm(T[:3, 3] - t_gt))
-        err_deg = float(_rel_angle_deg(R_gt, T[:3, :3]))
+        T_gt = np.eye(4)
+        T_gt[:3, :3], T_gt[:3, 3] = a[0].T @ b[0], a[0].T @ (b[1] - a[1])
+        err_m, err_deg = pose_delta(T_gt, np.asarray(T_flat, np.float64).reshape(4, 4))
         wrong += err_m > p.wrong_m or err_deg > p.wrong_deg
         worst_m, worst_deg = max(worst_m, err_m), max(worst_deg, err_deg)
     return {"wrong_loops": int(wrong), "worst_loop_err_m": worst_m,

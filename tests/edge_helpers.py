@@ -66,6 +66,15 @@ def micro_keyframes(step: int = 5, n_features: int = 1000) -> tuple[SimpleNamesp
     return tuple(out)
 
 
+def drift(T: np.ndarray, i: int) -> np.ndarray:
+    """T with a growing odometry drift after i keyframes: 2 cm along x and 0.3° of yaw each."""
+    a = np.deg2rad(0.3 * i)
+    D = np.eye(4)
+    D[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    D[:3, 3] = [0.02 * i, 0, 0]
+    return D @ T
+
+
 def micro_camera():
     """CameraInfo of euroc-micro's rectified left camera."""
     from device.upload_message import CameraInfo

@@ -9,17 +9,9 @@ must remove most of the drift.
 from __future__ import annotations
 
 import numpy as np
-from edge_helpers import upload_messages
+from edge_helpers import drift, upload_messages
 
 from edge.global_map import DeviceMap
-
-
-def _drift(T: np.ndarray, i: int) -> np.ndarray:
-    a = np.deg2rad(0.3 * i)
-    D = np.eye(4)
-    D[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
-    D[:3, 3] = [0.02 * i, 0, 0]
-    return D @ T
 
 
 def test_loops_are_verified_and_remove_drift() -> None:
@@ -28,7 +20,7 @@ def test_loops_are_verified_and_remove_drift() -> None:
     m = DeviceMap("dev0")
     loops = []
     for msg in msgs:
-        msg.T_w_c = _drift(gt[msg.kf_id], msg.kf_id)
+        msg.T_w_c = drift(gt[msg.kf_id], msg.kf_id)
         found = m.insert(msg)
         loops += found
         m.optimise(5 if found else 1)
@@ -39,7 +31,7 @@ def test_loops_are_verified_and_remove_drift() -> None:
         assert np.linalg.norm(lc.T_cand_query[:3, 3] - T_gt[:3, 3]) < 0.15
         assert abs(lc.query_id - lc.cand_id) > m.p.loop_min_gap
     P = m.graph.poses()
-    err_drift = np.mean([np.linalg.norm(_drift(gt[k], k)[:3, 3] - gt[k][:3, 3]) for k in gt])
+    err_drift = np.mean([np.linalg.norm(drift(gt[k], k)[:3, 3] - gt[k][:3, 3]) for k in gt])
     err_opt = np.mean([np.linalg.norm(P[k][:3, 3] - gt[k][:3, 3]) for k in gt])
     print(f"\nloops {[(lc.cand_id, lc.query_id, lc.inliers) for lc in loops]}: mean position "
           f"error {err_drift * 100:.1f} cm drifted → {err_opt * 100:.1f} cm optimised")

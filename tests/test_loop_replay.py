@@ -12,19 +12,10 @@ import sqlite3
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
-from edge_helpers import upload_messages
+from edge_helpers import drift, upload_messages
 
 from experiments import loop_replay as lr
-
-
-def _drift(T: np.ndarray, i: int) -> np.ndarray:
-    a = np.deg2rad(0.3 * i)
-    D = np.eye(4)
-    D[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
-    D[:3, 3] = [0.02 * i, 0, 0]
-    return D @ T
 
 
 def _store(path: Path) -> Path:
@@ -33,7 +24,7 @@ def _store(path: Path) -> Path:
 
     s = EdgeStore(path)
     for m in upload_messages():
-        m.T_w_c = _drift(m.T_w_c, m.kf_id)
+        m.T_w_c = drift(m.T_w_c, m.kf_id)
         s.add_keyframe(m.device_id, m.kf_id, encode(m))
     s.close()
     return path
