@@ -97,6 +97,19 @@ class EdgeStore:
             return [r[0] for r in self._db.execute(
                 "SELECT DISTINCT device_id FROM keyframes ORDER BY device_id")]
 
+    def device(self, device_id: str | None = None) -> str:
+        """`device_id` if it has stored keyframes, or with None the store's only device;
+        ValueError naming the file otherwise (no keyframes, several devices, or absent)."""
+        devs = self.devices()
+        if not devs:
+            raise ValueError(f"{self.path}: the store holds no keyframes")
+        dev = device_id or (devs[0] if len(devs) == 1 else None)
+        if dev is None:
+            raise ValueError(f"{self.path}: several devices {devs}; name one of them")
+        if dev not in devs:
+            raise ValueError(f"{self.path}: device {device_id!r} not among {devs}")
+        return dev
+
     def keyframes(self, device_id: str) -> list[bytes]:
         """Stored keyframe messages in arrival order."""
         with self._lock:

@@ -118,10 +118,7 @@ def global_map_from_store(store_path: Path, out_dir: Path, T_B_C: np.ndarray,
 
     store = EdgeStore(store_path)
     try:
-        devs = store.devices()
-        dev = device_id or (devs[0] if len(devs) == 1 else None)
-        if dev is None or dev not in devs:
-            raise ValueError(f"{store_path}: device {device_id!r} not among {devs}")
+        dev = store.device(device_id)
         m = load_device_map(store, dev)
     finally:
         store.close()

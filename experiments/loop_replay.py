@@ -67,16 +67,12 @@ class ReplayResult:
     seconds: float
 
 
-def rotation_deg(R: np.ndarray) -> float:
-    """Rotation angle of R (3×3), degrees."""
-    c = (float(np.trace(R)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def pose_delta(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     """(metres, degrees) of A⁻¹ B for 4×4 poses."""
+    from experiments.loop_audit import _rel_angle_deg
+
     D = np.linalg.inv(A) @ B
-    return float(np.linalg.norm(D[:3, 3])), rotation_deg(D[:3, :3])
+    return float(np.linalg.norm(D[:3, 3])), float(_rel_angle_deg(A[:3, :3], B[:3, :3]))
 
 
 def path_length(m: Any, est: dict[int, np.ndarray], a: int, b: int) -> float:
@@ -102,12 +98,7 @@ def load_uploads(store_path: Path, device_id: str | None = None) -> list[Any]:
         raise ValueError(f"{p}: no such edge store")
     store = EdgeStore(p, read_only=True)         # ValueError naming p if it is no store
     try:
-        devs = store.devices()
-        if not devs:
-            raise ValueError(f"{p}: the store holds no keyframes")
-        dev = device_id or (devs[0] if len(devs) == 1 else None)
-        if dev is None or dev not in devs:
-            raise ValueError(f"{p}: device {device_id!r} not among {devs} (use --device)")
+        dev = store.device(device_id)
         out = []
         for i, raw in enumerate(store.keyframes(dev)):
             try:
@@ -177,10 +168,9 @@ def judge(loops: Sequence[ReplayedLoop], uploads: Sequence[Any], groundtruth: An
 
     gt = as_pose_arrays(groundtruth)
     T_BC = np.asarray(T_B_C, np.float64)
-    t_of = {kf.kf_id: kf.t_ns * 1e-9 for kf in uploads}
     t_ns = {kf.kf_id: kf.t_ns for kf in uploads}
     ids = sorted({i for lc in loops for i in (lc.cand_id, lc.query_id)}, key=t_ns.get)
-    Tw = _T_w_b(gt, np.array([t_of[i] for i in ids]), max_dt_s)
+    Tw = _T_w_b(gt, np.array([t_ns[i] * 1e-9 for i in ids]), max_dt_s)
     T_w_c = {ids[k]: T @ T_BC for k, T in Tw.items()}
     out = []
     for lc in loops:
