@@ -21,7 +21,7 @@ import numpy as np
 
 from edge.vi_graph import VIPoseGraph
 from slam.global_pose_graph import GlobalPoseGraph
-from slam.loop_closure import LoopCandidate, LoopDetector, verify_pnp
+from slam.loop_closure import LoopCandidate, LoopDetector, guided_support, verify_pnp
 from wire.schemas import KeyframeUpload
 
 
@@ -36,6 +36,12 @@ class MapParams:
     # `adaptslam loop-replay` on 10 kept stores (V102, room1) found 14 wrong of 217 verified
     # loops, 12 of them at spread ≤ 0.061, and no right one below 0.095
     loop_min_spread: float = 0.07
+    # guided matching of the candidate's window (candidate + its `loop_window` best covisible
+    # keyframes on the edge; slam.loop_closure): the loop pose is refined on those matches
+    # and the loop refused below `loop_min_support` of them (0: refine only)
+    loop_guided: bool = True
+    loop_window: int = 5
+    loop_min_support: int = 0
     loop_top: int = 5
     # a verified loop is only accepted when another loop hypothesis from one of the last
     # `consistency_window` queries agrees with it (the relative pose the two imply between
@@ -73,8 +79,9 @@ class DeviceMap:
         # loop funnel: queries made, candidates retrieved (votes), verified by PnP, accepted
         # by the consistency check (a hypothesis can be accepted by a later query)
         self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0,
-                           "rejected_spread": 0}
+                           "rejected_spread": 0, "rejected_support": 0}
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
+        self._covis: dict[int, dict[int, int]] = {}    # kf -> {kf on edge: shared points}
         self.version = 0
         self.changed_in: dict[int, int] = {}
         self.published: dict[int, np.ndarray] = {}
@@ -112,6 +119,12 @@ class DeviceMap:
             if other not in self.kfs and other != kf.kf_id:
                 self._wanted.setdefault(other, {})[kf.kf_id] = w
         self.kfs[kf.kf_id] = kf
+        mine = self._covis.setdefault(kf.kf_id, {})
+        for other, w in covis.items():
+            if other in self.kfs and other != kf.kf_id:
+                mine[other] = max(mine.get(other, 0), w)
+                theirs = self._covis.setdefault(other, {})
+                theirs[kf.kf_id] = max(theirs.get(kf.kf_id, 0), w)
         if len(self.graph) == 0 and kf.imu_cal is not None:
             self.graph = VIPoseGraph(kf.imu_cal)
         g = self.graph
@@ -130,7 +143,7 @@ class DeviceMap:
             st["queries"] += 1
             for cand, votes in self.detector.query(kf.descriptors, exclude, self.p.loop_top):
                 st["retrieved"] += 1
-                lc = self._verify(cand, kf, votes)
+                lc = self._verify(cand, kf, votes, est)
                 if lc is not None:
                     st["verified"] += 1
                     self.last_verified.append(lc)
@@ -182,7 +195,8 @@ class DeviceMap:
             out.append(lc)
         return out
 
-    def _verify(self, cand_id: int, q: KeyframeUpload, votes: int) -> LoopCandidate | None:
+    def _verify(self, cand_id: int, q: KeyframeUpload, votes: int,
+                est: dict[int, np.ndarray]) -> LoopCandidate | None:
         c = self.kfs[cand_id]
         idx, X = c.points_cam()
         K = np.array([[q.fx, 0, q.cx], [0, q.fy, q.cy], [0, 0, 1.0]])
@@ -194,7 +208,35 @@ class DeviceMap:
         if res[2] < self.p.loop_min_spread:
             self.loop_stats["rejected_spread"] += 1
             return None
-        return LoopCandidate(cand_id, q.kf_id, res[0], res[1], votes, res[2])
+        T, support = res[0], -1
+        if self.p.loop_guided:
+            X, D = self._window_points(cand_id, est)
+            T, support = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
+                                        (q.width, q.height))
+            if support < self.p.loop_min_support:
+                self.loop_stats["rejected_support"] += 1
+                return None
+        return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support)
+
+    def _window_points(self, cand_id: int, est: dict[int, np.ndarray]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Map points (m,3, candidate camera frame, metres) and descriptors (m,32) of the
+        candidate and its `loop_window` best covisible keyframes (by shared points) on the
+        edge, placed by the graph's current estimate."""
+        nbrs = sorted(((w, a) for a, w in self._covis.get(cand_id, {}).items() if a in est),
+                      reverse=True)[:self.p.loop_window]
+        T_c_w = np.linalg.inv(est[cand_id]) if cand_id in est else None
+        pts, descs = [], []
+        for k in [cand_id] + [a for _, a in nbrs]:
+            idx, X = self.kfs[k].points_cam()
+            if k != cand_id:
+                if T_c_w is None:
+                    continue
+                T = T_c_w @ est[k]
+                X = X @ T[:3, :3].T + T[:3, 3]
+            pts.append(X)
+            descs.append(self.kfs[k].descriptors[idx])
+        return np.concatenate(pts), np.concatenate(descs)
 
     def add_loop(self, a: int, b: int, T_a_b: np.ndarray) -> None:
         """Add a loop constraint to the graph."""

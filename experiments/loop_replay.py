@@ -6,7 +6,8 @@ exactly as `EdgeService` does (insert with loop search, then iSAM2: `loop_iters`
 after a loop, else one), so a change of `MapParams` (loop verification) can be measured on
 the same uploads, without tracking, the link or the device. Every PnP-verified hypothesis is
 kept too (`ReplayResult.verified`), accepted by the consistency check or not, with its image
-coverage (`spread`, slam.loop_closure), so a threshold can be read off before it is set.
+coverage (`spread`) and guided support (`support`, slam.loop_closure), so a threshold can be
+read off before it is set.
 
 Each accepted loop is judged by its **relative pose**, not by the place: T_cand_query (camera
 of the query in the candidate's camera frame, metres) against the ground truth's
@@ -47,6 +48,7 @@ class ReplayedLoop:
     T_cand_query: np.ndarray = field(repr=False, compare=False, default_factory=lambda: np.eye(4))
     err_m: float | None = None
     err_deg: float | None = None
+    support: int = -1             # guided matches of the candidate's window (-1: not computed)
 
     def wrong(self, wrong_m: float, wrong_deg: float) -> bool | None:
         """True/False by the thresholds; None when not judged (no ground truth)."""
@@ -143,7 +145,7 @@ def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> Replayed
     return ReplayedLoop(lc.cand_id, lc.query_id, (m.kfs[lc.cand_id].t_ns - t0_ns) * 1e-9,
                         (m.kfs[lc.query_id].t_ns - t0_ns) * 1e-9, lc.inliers, cm, cd,
                         path_length(m, est, lc.cand_id, lc.query_id), lc.spread,
-                        lc.T_cand_query)
+                        lc.T_cand_query, support=lc.support)
 
 
 def _T_w_b(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> dict[int, np.ndarray]:
@@ -251,11 +253,11 @@ def wrong_table(loops: Sequence[ReplayedLoop], j: Judgement = Judgement()) -> st
     bad = [lc for lc in loops if lc.wrong(j.wrong_m, j.wrong_deg)]
     if not bad:
         return ""
-    lines = ["| cand → query [s] | inliers | spread | path [m] | correction [m / °] | "
-             "error [m / °] |", "|---|---|---|---|---|---|"]
+    lines = ["| cand → query [s] | inliers | spread | support | path [m] | "
+             "correction [m / °] | error [m / °] |", "|---|---|---|---|---|---|---|"]
     for lc in bad:
         lines.append(f"| {lc.t_cand_s:.1f} → {lc.t_query_s:.1f} | {lc.inliers} | "
-                     f"{lc.spread:.3f} | "
+                     f"{lc.spread:.3f} | {lc.support if lc.support >= 0 else '–'} | "
                      f"{lc.path_m:.1f} | {lc.corr_m:.2f} / {lc.corr_deg:.1f} | "
                      f"{_f(lc.err_m, 2)} / "
                      f"{_f(lc.err_deg, 1)} |")

@@ -24,6 +24,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
 
 
 @dataclass
@@ -36,6 +39,7 @@ class LoopCandidate:
     inliers: int
     votes: int
     spread: float = 1.0       # inliers' convex hull / image area (smaller of the two views)
+    support: int = -1         # guided matches of the candidate's window (-1: not computed)
 
 
 def hull_fraction(px: np.ndarray, width: int, height: int) -> float:
@@ -154,3 +158,97 @@ def verify_pnp(query_kp: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarr
             c_px = cand_kp[cand_pts_idx[np.array(ci)]][ok_in]
             spread = min(spread, hull_fraction(c_px, w, h))
     return np.linalg.inv(T_q_c), n_in, spread
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distances (bits) of two (n,32) uint8 descriptor arrays."""
+    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+
+
+def _project(T_q_c: np.ndarray, X: np.ndarray, K: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (n,2) of camera-c points X (n,3) in camera q, and a mask of those in front."""
+    P = X @ T_q_c[:3, :3].T + T_q_c[:3, 3]
+    front = P[:, 2] > 0.05
+    uv = np.full((X.shape[0], 2), np.inf)
+    uv[front] = (P[front, :2] / P[front, 2:3]) @ K[:2, :2].T + K[:2, 2]
+    return uv, front
+
+
+def guided_matches(T_q_c: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
+                   pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
+                   image_wh: tuple[int, int], radius_px: float, max_hamming: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(point indices, query keypoint indices) of guided matches (module doc): points pts_cam
+    (m,3) in camera c projected with T_q_c (4×4, q ← c) into the query image."""
+    empty = np.zeros(0, np.int64)
+    if pts_cam.shape[0] == 0 or query_kp.shape[0] == 0:
+        return empty, empty
+    uv, front = _project(T_q_c, pts_cam, K)
+    w, h = image_wh
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    pi = np.flatnonzero(inside)
+    if pi.size == 0:
+        return empty, empty
+    near = cKDTree(query_kp.astype(np.float64)).query_ball_point(uv[pi], r=radius_px)
+    counts = np.fromiter((len(n) for n in near), np.int64, pi.size)
+    if counts.sum() == 0:
+        return empty, empty
+    p_all = np.repeat(pi, counts)
+    q_all = np.fromiter((j for n in near for j in n), np.int64, int(counts.sum()))
+    d = hamming(pts_desc[p_all], query_desc[q_all])
+    ok = d <= max_hamming
+    p_all, q_all, d = p_all[ok], q_all[ok], d[ok]
+    # best keypoint per point, then best point per keypoint
+    for by_point in (True, False):
+        key = p_all if by_point else q_all
+        order = np.lexsort((d, key))
+        first = np.ones(order.size, bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        keep = order[first]
+        p_all, q_all, d = p_all[keep], q_all[keep], d[keep]
+    return p_all, q_all
+
+
+def _refine(T_q_c: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray
+            ) -> np.ndarray | None:
+    """T_q_c refined by Levenberg–Marquardt on 3D–2D matches (None if OpenCV fails)."""
+    rvec, _ = cv2.Rodrigues(T_q_c[:3, :3])
+    tvec = T_q_c[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec, tvec, useExtrinsicGuess=True,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return T
+
+
+def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
+                   pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
+                   image_wh: tuple[int, int], radius_px: float = 8.0, max_hamming: int = 50,
+                   reproj_px: float = 3.0) -> tuple[np.ndarray, int]:
+    """(refined T_cand_query, support) of a PnP loop (module doc). pts_cam (m,3): the window's
+    points in the candidate camera frame (metres), pts_desc (m,32) their descriptors;
+    query_kp (n,2) rectified pixels; image_wh (width, height) pixels. Twice: matches are
+    searched within radius_px, the pose refined on all of them, then on those within
+    reproj_px of it; the support is the count within reproj_px of the final pose."""
+    Kd = K.astype(np.float64)
+    T_q_c = np.linalg.inv(np.asarray(T_cand_query, np.float64))
+    support = 0
+    for _ in range(2):          # match, refine on all matches, then on those within reproj_px
+        pi, qi = guided_matches(T_q_c, query_kp, query_desc, pts_cam, pts_desc, Kd, image_wh,
+                                radius_px, max_hamming)
+        obj, img = pts_cam[pi].astype(np.float64), query_kp[qi].astype(np.float64)
+        keep = np.ones(pi.size, bool)
+        for _ in range(2):
+            if keep.sum() < 6:
+                return np.linalg.inv(T_q_c), int(keep.sum())
+            T_new = _refine(T_q_c, obj[keep], img[keep], Kd)
+            if T_new is None:
+                return np.linalg.inv(T_q_c), 0
+            T_q_c = T_new
+            uv, _ = _project(T_q_c, obj, Kd)
+            keep = np.linalg.norm(uv - img, axis=1) < reproj_px
+        support = int(keep.sum())
+    return np.linalg.inv(T_q_c), support

@@ -1,0 +1,154 @@
+"""Guided matching of a loop candidate's window (slam.loop_closure.guided_*): brute-force
+agreement on random data, pose refinement and support on synthetic scenes, and the edge map's
+use of it on euroc-micro's real revisits."""
+
+from __future__ import annotations
+
+import numpy as np
+from edge_helpers import upload_messages
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edge.global_map import DeviceMap, MapParams
+from slam.loop_closure import guided_matches, guided_support, hamming
+
+K = np.array([[450.0, 0, 376.0], [0, 450.0, 240.0], [0, 0, 1]])
+WH = (752, 480)
+
+
+def _pose(rng: np.random.Generator, m: float, deg: float) -> np.ndarray:
+    """A random rigid motion of `m` metres and `deg` degrees."""
+    import cv2
+
+    axis = rng.normal(size=3)
+    R = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))[0]
+    t = rng.normal(size=3)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t / np.linalg.norm(t) * m
+    return T
+
+
+def _project(T_q_c: np.ndarray, X: np.ndarray) -> np.ndarray:
+    P = X @ T_q_c[:3, :3].T + T_q_c[:3, 3]
+    return (P[:, :2] / P[:, 2:3]) @ K[:2, :2].T + K[:2, 2]
+
+
+def test_hamming_counts_differing_bits() -> None:
+    rng = np.random.default_rng(1)
+    a, b = rng.integers(0, 256, (50, 32), dtype=np.uint8), rng.integers(0, 256, (50, 32),
+                                                                            dtype=np.uint8)
+    want = np.unpackbits(np.bitwise_xor(a, b), axis=1).sum(axis=1)
+    assert np.array_equal(hamming(a, b), want)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**16), st.floats(2.0, 20.0), st.integers(20, 120))
+def test_guided_matches_agree_with_brute_force(seed: int, radius: float, max_ham: int) -> None:
+    rng = np.random.default_rng(seed)
+    n_pts, n_kp = 60, 80
+    X = np.column_stack([rng.uniform(-2, 2, n_pts), rng.uniform(-1.5, 1.5, n_pts),
+                         rng.uniform(0.5, 6, n_pts)])
+    X[:5, 2] = -1.0                                       # behind the camera
+    T_q_c = _pose(rng, 0.2, 5.0)
+    kp = np.column_stack([rng.uniform(0, WH[0], n_kp), rng.uniform(0, WH[1], n_kp)])
+    uv = _project(T_q_c, X[5:])
+    kp[:30] = uv[:30] + rng.normal(0, radius / 2, (30, 2))   # many near, some within radius
+    pd = rng.integers(0, 256, (n_pts, 32), dtype=np.uint8)
+    qd = rng.integers(0, 256, (n_kp, 32), dtype=np.uint8)
+    qd[:30] = pd[5:35]
+    flips = rng.integers(0, 256, (30, 32), dtype=np.uint8) & rng.integers(0, 256, (30, 32),
+                                                                           dtype=np.uint8)
+    qd[:30] ^= flips & np.uint8(rng.integers(0, 256))
+    pi, qi = guided_matches(T_q_c, kp, qd, X, pd, K, WH, radius, max_ham)
+    # brute force: all admissible pairs, best keypoint per point, then best point per keypoint
+    P = X @ T_q_c[:3, :3].T + T_q_c[:3, 3]
+    pairs = []
+    for i in range(n_pts):
+        if P[i, 2] <= 0.05:
+            continue
+        u = P[i, :2] / P[i, 2] @ K[:2, :2].T + K[:2, 2]
+        if not (0 <= u[0] < WH[0] and 0 <= u[1] < WH[1]):
+            continue
+        for j in range(n_kp):
+            d = int(np.unpackbits(pd[i] ^ qd[j]).sum())
+            if np.linalg.norm(kp[j] - u) <= radius and d <= max_ham:
+                pairs.append((d, i, j))
+    best_p: dict[int, tuple[int, int, int]] = {}
+    for d, i, j in sorted(pairs):
+        best_p.setdefault(i, (d, i, j))
+    best_q: dict[int, tuple[int, int, int]] = {}
+    for d, i, j in sorted(best_p.values()):
+        best_q.setdefault(j, (d, i, j))
+    want = {(i, j) for _, i, j in best_q.values()}
+    got = set(zip(pi.tolist(), qi.tolist(), strict=True))
+    # ties in distance may pick another pair of equal distance: compare the distances
+    assert len(got) == len(want)
+    dist = {(i, j): int(np.unpackbits(pd[i] ^ qd[j]).sum()) for i, j in got | want}
+    assert sorted(dist[p] for p in got) == sorted(dist[p] for p in want)
+
+
+def _scene(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    X = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(2, 8, n)])
+    return X, rng.integers(0, 256, (n, 32), dtype=np.uint8)
+
+
+def test_guided_support_refines_a_rough_pose_and_counts_the_place() -> None:
+    rng = np.random.default_rng(3)
+    X, D = _scene(rng, 400)
+    T_q_c = _pose(rng, 0.5, 10.0)
+    kp = _project(T_q_c, X) + rng.normal(0, 0.5, (400, 2))
+    inside = (kp[:, 0] >= 0) & (kp[:, 0] < WH[0]) & (kp[:, 1] >= 0) & (kp[:, 1] < WH[1])
+    kp, qd = kp[inside], D[inside]
+    rough = T_q_c @ _pose(rng, 0.03, 0.5)                  # a PnP pose 3 cm / 0.5° off
+    T, support = guided_support(np.linalg.inv(rough), kp, qd, X, D, K, WH)
+    T_true = np.linalg.inv(T_q_c)
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.01
+    assert support >= 0.9 * inside.sum()
+
+
+def test_a_pose_fitted_on_one_patch_has_little_support() -> None:
+    rng = np.random.default_rng(4)
+    X, D = _scene(rng, 400)
+    T_q_c = _pose(rng, 0.5, 10.0)
+    patch = np.flatnonzero((np.abs(X[:, 0]) < 0.6) & (np.abs(X[:, 1]) < 0.6))
+    # the query sees the patch elsewhere: same descriptors, pixels fitted by a wrong pose;
+    # the rest of its keypoints are another place (random descriptors)
+    wrong = T_q_c @ _pose(rng, 1.5, 25.0)
+    kp_patch = _project(T_q_c, X[patch])
+    other = np.column_stack([rng.uniform(0, WH[0], 300), rng.uniform(0, WH[1], 300)])
+    kp = np.vstack([kp_patch, other])
+    qd = np.vstack([D[patch], rng.integers(0, 256, (300, 32), dtype=np.uint8)])
+    # the patch's own pose: what PnP on the patch alone returns
+    T_right, s_patch = guided_support(np.linalg.inv(T_q_c), kp, qd, X, D, K, WH)
+    _, s_wrong = guided_support(np.linalg.inv(wrong), kp, qd, X, D, K, WH)
+    assert s_patch <= len(patch) + 5        # only the patch supports it, not the place
+    assert s_wrong < 10
+    assert np.allclose(T_right, np.linalg.inv(T_q_c), atol=0.05)
+
+
+def test_edge_map_refines_loops_on_real_revisits_and_refuses_unsupported_ones() -> None:
+    msgs = upload_messages()             # uploads at ground truth: locally exact windows
+    gt = {m.kf_id: m.T_w_c.copy() for m in msgs}
+
+    def loops(params: MapParams) -> tuple[DeviceMap, list]:
+        m = DeviceMap("dev0", params)
+        out = []
+        for msg in msgs:
+            m.insert(msg)
+            out += m.last_verified
+            m.optimise(1)
+        return m, out
+
+    def err(lc) -> float:
+        T_gt = np.linalg.inv(gt[lc.cand_id]) @ gt[lc.query_id]
+        return float(np.linalg.norm(lc.T_cand_query[:3, 3] - T_gt[:3, 3]))
+
+    _, plain = loops(MapParams(loop_guided=False))
+    _, guided = loops(MapParams())
+    assert plain and len(plain) == len(guided)
+    assert all(lc.support == -1 for lc in plain)
+    assert all(lc.support >= lc.inliers for lc in guided)   # the window adds matches
+    assert max(err(lc) for lc in guided) < 0.02
+    assert sum(map(err, guided)) < sum(map(err, plain))
+    strict, none = loops(MapParams(loop_min_support=max(lc.support for lc in guided) + 1))
+    assert none == [] and strict.loop_stats["rejected_support"] == len(guided)
