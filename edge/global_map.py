@@ -42,6 +42,7 @@ class MapParams:
     loop_guided: bool = True
     loop_window: int = 5
     loop_min_support: int = 0
+    loop_min_support_spread: float = 0.0
     loop_top: int = 5
     # a verified loop is only accepted when another loop hypothesis from one of the last
     # `consistency_window` queries agrees with it (the relative pose the two imply between
@@ -208,15 +209,16 @@ class DeviceMap:
         if res[2] < self.p.loop_min_spread:
             self.loop_stats["rejected_spread"] += 1
             return None
-        T, support = res[0], -1
+        T, support, s_spread = res[0], -1, -1.0
         if self.p.loop_guided:
             X, D = self._window_points(cand_id, est)
-            T, support = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
-                                        (q.width, q.height))
-            if support < self.p.loop_min_support:
+            T, support, s_spread = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
+                                                  (q.width, q.height))
+            if support < self.p.loop_min_support or \
+                    s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
                 return None
-        return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support)
+        return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread)
 
     def _window_points(self, cand_id: int, est: dict[int, np.ndarray]
                        ) -> tuple[np.ndarray, np.ndarray]:

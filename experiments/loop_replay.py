@@ -49,6 +49,7 @@ class ReplayedLoop:
     err_m: float | None = None
     err_deg: float | None = None
     support: int = -1             # guided matches of the candidate's window (-1: not computed)
+    support_spread: float = -1.0  # their image coverage (query view)
 
     def wrong(self, wrong_m: float, wrong_deg: float) -> bool | None:
         """True/False by the thresholds; None when not judged (no ground truth)."""
@@ -145,7 +146,8 @@ def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> Replayed
     return ReplayedLoop(lc.cand_id, lc.query_id, (m.kfs[lc.cand_id].t_ns - t0_ns) * 1e-9,
                         (m.kfs[lc.query_id].t_ns - t0_ns) * 1e-9, lc.inliers, cm, cd,
                         path_length(m, est, lc.cand_id, lc.query_id), lc.spread,
-                        lc.T_cand_query, support=lc.support)
+                        lc.T_cand_query, support=lc.support,
+                        support_spread=lc.support_spread)
 
 
 def _T_w_b(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> dict[int, np.ndarray]:

@@ -40,6 +40,7 @@ class LoopCandidate:
     votes: int
     spread: float = 1.0       # inliers' convex hull / image area (smaller of the two views)
     support: int = -1         # guided matches of the candidate's window (-1: not computed)
+    support_spread: float = -1.0   # their convex hull / image area (query view)
 
 
 def hull_fraction(px: np.ndarray, width: int, height: int) -> float:
@@ -227,28 +228,27 @@ def _refine(T_q_c: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray
 def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
                    pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
                    image_wh: tuple[int, int], radius_px: float = 8.0, max_hamming: int = 50,
-                   reproj_px: float = 3.0) -> tuple[np.ndarray, int]:
-    """(refined T_cand_query, support) of a PnP loop (module doc). pts_cam (m,3): the window's
-    points in the candidate camera frame (metres), pts_desc (m,32) their descriptors;
+                   reproj_px: float = 3.0) -> tuple[np.ndarray, int, float]:
+    """(refined T_cand_query, support, support spread) of a PnP loop (module doc). pts_cam
+    (m,3): the window's points in the candidate camera frame (metres), pts_desc (m,32) their
+    descriptors;
     query_kp (n,2) rectified pixels; image_wh (width, height) pixels. Twice: matches are
     searched within radius_px, the pose refined on all of them, then on those within
-    reproj_px of it; the support is the count within reproj_px of the final pose."""
+    reproj_px of it; the support is the count within reproj_px of the final pose, its spread
+    their convex hull over the image area."""
     Kd = K.astype(np.float64)
     T_q_c = np.linalg.inv(np.asarray(T_cand_query, np.float64))
-    support = 0
+    keep, img = np.zeros(0, bool), np.zeros((0, 2))
     for _ in range(2):          # match, refine on all matches, then on those within reproj_px
         pi, qi = guided_matches(T_q_c, query_kp, query_desc, pts_cam, pts_desc, Kd, image_wh,
                                 radius_px, max_hamming)
         obj, img = pts_cam[pi].astype(np.float64), query_kp[qi].astype(np.float64)
         keep = np.ones(pi.size, bool)
         for _ in range(2):
-            if keep.sum() < 6:
-                return np.linalg.inv(T_q_c), int(keep.sum())
-            T_new = _refine(T_q_c, obj[keep], img[keep], Kd)
+            T_new = _refine(T_q_c, obj[keep], img[keep], Kd) if keep.sum() >= 6 else None
             if T_new is None:
-                return np.linalg.inv(T_q_c), 0
+                return np.linalg.inv(T_q_c), 0, 0.0
             T_q_c = T_new
             uv, _ = _project(T_q_c, obj, Kd)
             keep = np.linalg.norm(uv - img, axis=1) < reproj_px
-        support = int(keep.sum())
-    return np.linalg.inv(T_q_c), support
+    return np.linalg.inv(T_q_c), int(keep.sum()), hull_fraction(img[keep], *image_wh)

@@ -100,10 +100,11 @@ def test_guided_support_refines_a_rough_pose_and_counts_the_place() -> None:
     inside = (kp[:, 0] >= 0) & (kp[:, 0] < WH[0]) & (kp[:, 1] >= 0) & (kp[:, 1] < WH[1])
     kp, qd = kp[inside], D[inside]
     rough = T_q_c @ _pose(rng, 0.03, 0.5)                  # a PnP pose 3 cm / 0.5° off
-    T, support = guided_support(np.linalg.inv(rough), kp, qd, X, D, K, WH)
+    T, support, spread = guided_support(np.linalg.inv(rough), kp, qd, X, D, K, WH)
     T_true = np.linalg.inv(T_q_c)
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.01
     assert support >= 0.9 * inside.sum()
+    assert spread > 0.5                     # the place's points cover the image
 
 
 def test_a_pose_fitted_on_one_patch_has_little_support() -> None:
@@ -119,10 +120,11 @@ def test_a_pose_fitted_on_one_patch_has_little_support() -> None:
     kp = np.vstack([kp_patch, other])
     qd = np.vstack([D[patch], rng.integers(0, 256, (300, 32), dtype=np.uint8)])
     # the patch's own pose: what PnP on the patch alone returns
-    T_right, s_patch = guided_support(np.linalg.inv(T_q_c), kp, qd, X, D, K, WH)
-    _, s_wrong = guided_support(np.linalg.inv(wrong), kp, qd, X, D, K, WH)
+    T_right, s_patch, spread_patch = guided_support(np.linalg.inv(T_q_c), kp, qd, X, D, K, WH)
+    _, s_wrong, _ = guided_support(np.linalg.inv(wrong), kp, qd, X, D, K, WH)
     assert s_patch <= len(patch) + 5        # only the patch supports it, not the place
     assert s_wrong < 10
+    assert spread_patch < 0.15              # and they cover the patch only
     assert np.allclose(T_right, np.linalg.inv(T_q_c), atol=0.05)
 
 

@@ -141,6 +141,7 @@ def test_cli_prints_a_table_per_store(store: Path, tmp_path: Path,
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [r["variant"] for r in rows] == ["as-is", "off"]
     assert rows[0]["accepted"] == len(rows[0]["loops"]) > 0 and rows[1]["accepted"] == 0
+    assert all(h["support"] > 0 for h in rows[0]["verified"])   # guided matching ran
     assert main(["loop-replay", str(tmp_path / "none.sqlite"), "--sequence",
                  "euroc-micro"]) == 2
     assert "none.sqlite: no such edge store" in capsys.readouterr().out
