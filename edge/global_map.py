@@ -37,12 +37,14 @@ class MapParams:
     # loops, 12 of them at spread ≤ 0.061, and no right one below 0.095
     loop_min_spread: float = 0.07
     # guided matching of the candidate's window (candidate + its `loop_window` best covisible
-    # keyframes on the edge; slam.loop_closure): the loop pose is refined on those matches
-    # and the loop refused below `loop_min_support` of them (0: refine only)
+    # keyframes on the edge; slam.loop_closure): the loop pose is refined on those matches,
+    # and the loop refused when they cover less than `loop_min_support_spread` of the image.
+    # 0.12: `adaptslam loop-replay` on 12 kept stores (8 V102/V103, 4 room1/room6) refused 4
+    # of the 12 wrong hypotheses left after refinement and none of 911 right ones (lowest
+    # right 0.152); their count does not separate (wrong 166-458, right from 113)
     loop_guided: bool = True
     loop_window: int = 5
-    loop_min_support: int = 0
-    loop_min_support_spread: float = 0.0
+    loop_min_support_spread: float = 0.12
     loop_top: int = 5
     # a verified loop is only accepted when another loop hypothesis from one of the last
     # `consistency_window` queries agrees with it (the relative pose the two imply between
@@ -214,8 +216,7 @@ class DeviceMap:
             X, D = self._window_points(cand_id, est)
             T, support, s_spread = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
                                                   (q.width, q.height))
-            if support < self.p.loop_min_support or \
-                    s_spread < self.p.loop_min_support_spread:
+            if s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
                 return None
         return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread)

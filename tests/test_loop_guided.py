@@ -152,5 +152,6 @@ def test_edge_map_refines_loops_on_real_revisits_and_refuses_unsupported_ones() 
     assert all(lc.support >= lc.inliers for lc in guided)   # the window adds matches
     assert max(err(lc) for lc in guided) < 0.02
     assert sum(map(err, guided)) < sum(map(err, plain))
-    strict, none = loops(MapParams(loop_min_support=max(lc.support for lc in guided) + 1))
+    strict, none = loops(MapParams(
+        loop_min_support_spread=max(lc.support_spread for lc in guided) + 0.01))
     assert none == [] and strict.loop_stats["rejected_support"] == len(guided)
