@@ -16,6 +16,17 @@ image are one textured patch seen twice: a poster, or in the renders one real-im
 pasted at two places of the room. Such a PnP solution fits the patch, not the place
 (`experiments.loop_replay` on 14 kept stores: the 9 grossly wrong loops, 1–2.4 m and 17–47°
 off, cover 0.3–6.1 %; right loops 8.9–65 %).
+
+Support (guided matching, after ORB-SLAM3's loop closing, which projects the candidate's
+covisible window into the query): the map points of the candidate and of its best covisible
+neighbours, in the candidate's frame, are projected into the query with the PnP pose; each
+takes the query keypoint within `radius_px` whose descriptor is nearest (≤ `max_hamming`),
+one point per keypoint. The pose is refined on those matches and the support is the number of
+them that reproject within `reproj_px`. A loop fitted on one patch has the patch's matches
+only; a right loop is supported by the rest of the place too, so the image coverage of the
+support (`support_spread`) separates them better than the PnP inliers' (12 kept stores, after
+refinement: right loops from 0.152, the wrong ones from 0.071). The count does not: the
+window's neighbours see the same patch, so a patch loop gains matches too.
 """
 
 from __future__ import annotations
