@@ -142,7 +142,7 @@ def test_cli_prints_a_table_per_store(store: Path, tmp_path: Path,
     assert "refused (spread / support)" in text
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [r["variant"] for r in rows] == ["as-is", "off", "strict"]
-    assert rows[2]["verified"] == 0 < rows[2]["refused_support"]
+    assert rows[2]["verified"] == [] and rows[2]["refused_support"] > 0
     assert rows[0]["accepted"] == len(rows[0]["loops"]) > 0 and rows[1]["accepted"] == 0
     assert all(h["support"] > 0 for h in rows[0]["verified"])   # guided matching ran
     assert main(["loop-replay", str(tmp_path / "none.sqlite"), "--sequence",
