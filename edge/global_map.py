@@ -21,7 +21,13 @@ import numpy as np
 
 from edge.vi_graph import VIPoseGraph
 from slam.global_pose_graph import GlobalPoseGraph
-from slam.loop_closure import LoopCandidate, LoopDetector, guided_support, verify_pnp
+from slam.loop_closure import (
+    LoopCandidate,
+    LoopDetector,
+    guided_support,
+    projected_support,
+    verify_pnp,
+)
 from wire.schemas import KeyframeUpload
 
 
@@ -45,6 +51,13 @@ class MapParams:
     loop_guided: bool = True
     loop_window: int = 5
     loop_min_support_spread: float = 0.12
+    # geometric validation (ORB-SLAM3): the loop, composed with the device's relative poses,
+    # must also be supported in `loop_min_validated` of the query's `loop_validate` best
+    # covisible keyframes on the edge (≥ `loop_validate_matches` guided matches each; a
+    # query with fewer neighbours on the edge needs all of them). 0: off (measured only)
+    loop_validate: int = 3
+    loop_validate_matches: int = 30
+    loop_min_validated: int = 0
     loop_top: int = 5
     # a verified loop is only accepted when another loop hypothesis from one of the last
     # `consistency_window` queries agrees with it (the relative pose the two imply between
@@ -82,7 +95,8 @@ class DeviceMap:
         # loop funnel: queries made, candidates retrieved (votes), verified by PnP, accepted
         # by the consistency check (a hypothesis can be accepted by a later query)
         self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0,
-                           "rejected_spread": 0, "rejected_support": 0}
+                           "rejected_spread": 0, "rejected_support": 0,
+                           "rejected_validation": 0}
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self._covis: dict[int, dict[int, int]] = {}    # kf -> {kf on edge: shared points}
         self.version = 0
@@ -219,7 +233,33 @@ class DeviceMap:
             if s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
                 return None
+            nbr = self._neighbour_support(q.kf_id, T, X, D, est)
+            need = min(self.p.loop_min_validated, len(nbr))
+            if sum(n >= self.p.loop_validate_matches for n in nbr) < need:
+                self.loop_stats["rejected_validation"] += 1
+                return None
+            return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread,
+                                 tuple(nbr))
         return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread)
+
+    def _neighbour_support(self, q_id: int, T_cand_query: np.ndarray, X: np.ndarray,
+                           D: np.ndarray, est: dict[int, np.ndarray]) -> list[int]:
+        """Projected support of the loop (window points X, descriptors D, candidate frame) in
+        each of the query's `loop_validate` best covisible keyframes on the edge, placed by
+        the graph's estimate relative to the query."""
+        if q_id not in est:
+            return []
+        nbrs = sorted(((w, a) for a, w in self._covis.get(q_id, {}).items() if a in est),
+                      reverse=True)[:self.p.loop_validate]
+        T_q_c = np.linalg.inv(T_cand_query)
+        out = []
+        for _, a in nbrs:
+            n = self.kfs[a]
+            T_n_c = np.linalg.inv(est[a]) @ est[q_id] @ T_q_c
+            K = np.array([[n.fx, 0, n.cx], [0, n.fy, n.cy], [0, 0, 1.0]])
+            out.append(projected_support(T_n_c, n.keypoints, n.descriptors, X, D, K,
+                                         (n.width, n.height)))
+        return out
 
     def _window_points(self, cand_id: int, est: dict[int, np.ndarray]
                        ) -> tuple[np.ndarray, np.ndarray]:

@@ -50,6 +50,7 @@ class ReplayedLoop:
     err_deg: float | None = None
     support: int = -1             # guided matches of the candidate's window (-1: not computed)
     support_spread: float = -1.0  # their image coverage (query view)
+    neighbour_support: tuple[int, ...] = ()   # in the query's covisible keyframes
 
     def wrong(self, wrong_m: float, wrong_deg: float) -> bool | None:
         """True/False by the thresholds; None when not judged (no ground truth)."""
@@ -147,7 +148,8 @@ def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> Replayed
                         (m.kfs[lc.query_id].t_ns - t0_ns) * 1e-9, lc.inliers, cm, cd,
                         path_length(m, est, lc.cand_id, lc.query_id), lc.spread,
                         lc.T_cand_query, support=lc.support,
-                        support_spread=lc.support_spread)
+                        support_spread=lc.support_spread,
+                        neighbour_support=lc.neighbour_support)
 
 
 def _T_w_b(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> dict[int, np.ndarray]:

@@ -52,6 +52,7 @@ class LoopCandidate:
     spread: float = 1.0       # inliers' convex hull / image area (smaller of the two views)
     support: int = -1         # guided matches of the candidate's window (-1: not computed)
     support_spread: float = -1.0   # their convex hull / image area (query view)
+    neighbour_support: tuple[int, ...] = ()   # the same in the query's covisible keyframes
 
 
 def hull_fraction(px: np.ndarray, width: int, height: int) -> float:
@@ -263,3 +264,19 @@ def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: n
             uv, _ = _project(T_q_c, obj, Kd)
             keep = np.linalg.norm(uv - img, axis=1) < reproj_px
     return np.linalg.inv(T_q_c), int(keep.sum()), hull_fraction(img[keep], *image_wh)
+
+
+def projected_support(T_q_c: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
+                      pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
+                      image_wh: tuple[int, int], radius_px: float = 8.0,
+                      max_hamming: int = 50, reproj_px: float = 3.0) -> int:
+    """Guided matches of points pts_cam (camera c, metres) in view q at the fixed pose T_q_c
+    (q ← c) that reproject within reproj_px: the support of a loop in one of the query's
+    covisible keyframes (geometric validation; no refinement)."""
+    Kd = K.astype(np.float64)
+    pi, qi = guided_matches(T_q_c, query_kp, query_desc, pts_cam, pts_desc, Kd, image_wh,
+                            radius_px, max_hamming)
+    if pi.size == 0:
+        return 0
+    uv, _ = _project(T_q_c, pts_cam[pi].astype(np.float64), Kd)
+    return int(np.sum(np.linalg.norm(uv - query_kp[qi], axis=1) < reproj_px))

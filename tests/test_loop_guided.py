@@ -155,3 +155,33 @@ def test_edge_map_refines_loops_on_real_revisits_and_refuses_unsupported_ones() 
     strict, none = loops(MapParams(
         loop_min_support_spread=max(lc.support_spread for lc in guided) + 0.01))
     assert none == [] and strict.loop_stats["rejected_support"] == len(guided)
+
+
+def test_projected_support_counts_the_points_a_fixed_pose_explains() -> None:
+    from slam.loop_closure import projected_support
+
+    rng = np.random.default_rng(5)
+    X, D = _scene(rng, 300)
+    T_q_c = _pose(rng, 0.3, 8.0)
+    kp = _project(T_q_c, X) + rng.normal(0, 0.5, (300, 2))
+    n_right = projected_support(T_q_c, kp, D, X, D, K, WH)
+    n_off = projected_support(T_q_c @ _pose(rng, 0.5, 6.0), kp, D, X, D, K, WH)
+    inside = ((kp[:, 0] >= 0) & (kp[:, 0] < WH[0]) & (kp[:, 1] >= 0) & (kp[:, 1] < WH[1]))
+    assert n_right >= 0.9 * inside.sum() and n_off < 0.1 * n_right
+
+
+def test_geometric_validation_checks_the_query_neighbours_and_counts_refusals() -> None:
+    msgs = upload_messages()
+    m = DeviceMap("dev0")
+    verified = []
+    for msg in msgs:
+        m.insert(msg)
+        verified += m.last_verified
+        m.optimise(1)
+    assert verified and all(len(lc.neighbour_support) >= 1 for lc in verified)
+    assert all(max(lc.neighbour_support) >= 30 for lc in verified)   # neighbours see it too
+    strict = DeviceMap("dev0", MapParams(loop_min_validated=3, loop_validate_matches=10**6))
+    for msg in msgs:
+        strict.insert(msg)
+    assert strict.loop_stats["verified"] == 0
+    assert strict.loop_stats["rejected_validation"] == len(verified)
