@@ -225,6 +225,7 @@ def summary_row(name: str, result: ReplayResult, loops: Sequence[ReplayedLoop],
             "queries": st.get("queries", 0), "retrieved": st.get("retrieved", 0),
             "refused_spread": st.get("rejected_spread", 0),
             "refused_support": st.get("rejected_support", 0),
+            "refused_validation": st.get("rejected_validation", 0),
             "verified": st.get("verified", 0),
             "verified_wrong": sum(lc.wrong(j.wrong_m, j.wrong_deg) is True for lc in verified),
             "accepted": len(loops),
@@ -241,14 +242,15 @@ def _f(x: Any, nd: int = 3) -> str:
 
 def markdown(title: str, rows: Sequence[dict[str, Any]]) -> str:
     """The rows of one store as a markdown table under `title`."""
-    head = ("| variant | kfs | queries | retrieved | refused (spread / support) | verified | "
+    head = ("| variant | kfs | queries | retrieved | refused (spread / support / validation) "
+            "| verified | "
             "accepted | wrong | worst err [m / °] | edge-map ATE [m] | s |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [f"**{title}**", "", head]
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['keyframes']} | {r['queries']} | {r['retrieved']} | "
-            f"{r['refused_spread']} / {r['refused_support']} | "
+            f"{r['refused_spread']} / {r['refused_support']} / {r['refused_validation']} | "
             f"{r['verified']} ({r['verified_wrong']} wrong) | {r['accepted']} | {r['wrong']}"
             f"{' (+' + str(r['unjudged']) + ' unjudged)' if r['unjudged'] else ''} | "
             f"{_f(r['worst_err_m'])} / {_f(r['worst_err_deg'], 1)} | "
