@@ -53,8 +53,10 @@ class MapParams:
     loop_min_support_spread: float = 0.12
     # geometric validation (ORB-SLAM3): the loop, composed with the device's relative poses,
     # must also be supported in `loop_min_validated` of the query's `loop_validate` best
-    # covisible keyframes on the edge (≥ `loop_validate_matches` guided matches each; a
-    # query with fewer neighbours on the edge needs all of them). 0: off (measured only)
+    # covisible keyframes on the edge (≥ `loop_validate_matches` window points explained in
+    # each; a query with fewer neighbours on the edge needs all of them). 0: off. Measured
+    # on 12 stores (2 of 3, ≥ 20): refused 5 of 8 wrong and 57 of 911 right hypotheses and
+    # doubled a drifting run's edge-map error, so it stays off
     loop_validate: int = 3
     loop_validate_matches: int = 30
     loop_min_validated: int = 0
@@ -225,7 +227,7 @@ class DeviceMap:
         if res[2] < self.p.loop_min_spread:
             self.loop_stats["rejected_spread"] += 1
             return None
-        T, support, s_spread = res[0], -1, -1.0
+        T, support, s_spread, nbr = res[0], -1, -1.0, ()
         if self.p.loop_guided:
             X, D = self._window_points(cand_id, est)
             T, support, s_spread = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
@@ -233,14 +235,20 @@ class DeviceMap:
             if s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
                 return None
-            nbr = self._neighbour_support(q.kf_id, T, X, D, est)
-            need = min(self.p.loop_min_validated, len(nbr))
-            if sum(n >= self.p.loop_validate_matches for n in nbr) < need:
-                self.loop_stats["rejected_validation"] += 1
-                return None
-            return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread,
-                                 tuple(nbr))
-        return LoopCandidate(cand_id, q.kf_id, T, res[1], votes, res[2], support, s_spread)
+            if self.p.loop_min_validated > 0:
+                nbr = tuple(self._neighbour_support(q.kf_id, T, X, D, est))
+                need = min(self.p.loop_min_validated, len(nbr))
+                if sum(n >= self.p.loop_validate_matches for n in nbr) < need:
+                    self.loop_stats["rejected_validation"] += 1
+                    return None
+        return LoopCandidate(cand_id, q.kf_id, T, inliers=res[1], votes=votes, spread=res[2],
+                             support=support, support_spread=s_spread, neighbour_support=nbr)
+
+    def _best_covisible(self, kf_id: int, est: dict[int, np.ndarray], n: int) -> list[int]:
+        """Up to n keyframes on the edge sharing the most points with kf_id (estimated ones)."""
+        ranked = sorted(((w, a) for a, w in self._covis.get(kf_id, {}).items() if a in est),
+                        reverse=True)
+        return [a for _, a in ranked[:n]]
 
     def _neighbour_support(self, q_id: int, T_cand_query: np.ndarray, X: np.ndarray,
                            D: np.ndarray, est: dict[int, np.ndarray]) -> list[int]:
@@ -249,11 +257,9 @@ class DeviceMap:
         the graph's estimate relative to the query."""
         if q_id not in est:
             return []
-        nbrs = sorted(((w, a) for a, w in self._covis.get(q_id, {}).items() if a in est),
-                      reverse=True)[:self.p.loop_validate]
         T_q_c = np.linalg.inv(T_cand_query)
         out = []
-        for _, a in nbrs:
+        for a in self._best_covisible(q_id, est, self.p.loop_validate):
             n = self.kfs[a]
             T_n_c = np.linalg.inv(est[a]) @ est[q_id] @ T_q_c
             K = np.array([[n.fx, 0, n.cx], [0, n.fy, n.cy], [0, 0, 1.0]])
@@ -266,11 +272,9 @@ class DeviceMap:
         """Map points (m,3, candidate camera frame, metres) and descriptors (m,32) of the
         candidate and its `loop_window` best covisible keyframes (by shared points) on the
         edge, placed by the graph's current estimate."""
-        nbrs = sorted(((w, a) for a, w in self._covis.get(cand_id, {}).items() if a in est),
-                      reverse=True)[:self.p.loop_window]
         T_c_w = np.linalg.inv(est[cand_id]) if cand_id in est else None
         pts, descs = [], []
-        for k in [cand_id] + [a for _, a in nbrs]:
+        for k in [cand_id, *self._best_covisible(cand_id, est, self.p.loop_window)]:
             idx, X = self.kfs[k].points_cam()
             if k != cand_id:
                 if T_c_w is None:

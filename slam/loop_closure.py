@@ -52,7 +52,8 @@ class LoopCandidate:
     spread: float = 1.0       # inliers' convex hull / image area (smaller of the two views)
     support: int = -1         # guided matches of the candidate's window (-1: not computed)
     support_spread: float = -1.0   # their convex hull / image area (query view)
-    neighbour_support: tuple[int, ...] = ()   # the same in the query's covisible keyframes
+    neighbour_support: tuple[int, ...] = ()   # window points explained in the query's
+                                              # covisible keyframes (validation on only)
 
 
 def hull_fraction(px: np.ndarray, width: int, height: int) -> float:

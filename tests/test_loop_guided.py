@@ -172,7 +172,8 @@ def test_projected_support_counts_the_points_a_fixed_pose_explains() -> None:
 
 def test_geometric_validation_checks_the_query_neighbours_and_counts_refusals() -> None:
     msgs = upload_messages()
-    m = DeviceMap("dev0")
+    assert DeviceMap("dev0").p.loop_min_validated == 0          # off by default
+    m = DeviceMap("dev0", MapParams(loop_min_validated=1, loop_validate_matches=0))  # measure
     verified = []
     for msg in msgs:
         m.insert(msg)
