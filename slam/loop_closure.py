@@ -156,10 +156,7 @@ def verify_pnp(query_kp: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarr
     T_q_c = np.eye(4)
     T_q_c[:3, :3], T_q_c[:3, 3] = R, tvec.ravel()
     # re-count inliers after refinement
-    proj = (obj @ R.T + tvec.ravel())
-    front = proj[:, 2] > 1e-6
-    uv = np.full((obj.shape[0], 2), np.inf)
-    uv[front] = (proj[front, :2] / proj[front, 2:3]) @ K[:2, :2].T + K[:2, 2]
+    uv, _ = _project(T_q_c, obj, K, min_z=1e-6)
     ok_in = np.linalg.norm(uv - img, axis=1) < reproj_px
     n_in = int(np.sum(ok_in))
     if n_in < min_inliers:
@@ -179,11 +176,12 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
 
 
-def _project(T_q_c: np.ndarray, X: np.ndarray, K: np.ndarray
+def _project(T_q_c: np.ndarray, X: np.ndarray, K: np.ndarray, min_z: float = 0.05
              ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (n,2) of camera-c points X (n,3) in camera q, and a mask of those in front."""
+    """Pixels (n,2) of camera-c points X (n,3) in camera q (inf behind), and a mask of those
+    more than min_z metres in front."""
     P = X @ T_q_c[:3, :3].T + T_q_c[:3, 3]
-    front = P[:, 2] > 0.05
+    front = P[:, 2] > min_z
     uv = np.full((X.shape[0], 2), np.inf)
     uv[front] = (P[front, :2] / P[front, 2:3]) @ K[:2, :2].T + K[:2, 2]
     return uv, front
