@@ -37,8 +37,6 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
-
 
 @dataclass
 class LoopCandidate:
@@ -173,7 +171,7 @@ def verify_pnp(query_kp: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarr
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distances (bits) of two (n,32) uint8 descriptor arrays."""
-    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+    return np.bitwise_count(np.bitwise_xor(a, b)).sum(axis=1, dtype=np.int32)
 
 
 def _project(T_q_c: np.ndarray, X: np.ndarray, K: np.ndarray, min_z: float = 0.05
@@ -242,11 +240,10 @@ def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: n
                    reproj_px: float = 3.0) -> tuple[np.ndarray, int, float]:
     """(refined T_cand_query, support, support spread) of a PnP loop (module doc). pts_cam
     (m,3): the window's points in the candidate camera frame (metres), pts_desc (m,32) their
-    descriptors;
-    query_kp (n,2) rectified pixels; image_wh (width, height) pixels. Twice: matches are
-    searched within radius_px, the pose refined on all of them, then on those within
-    reproj_px of it; the support is the count within reproj_px of the final pose, its spread
-    their convex hull over the image area."""
+    descriptors; query_kp (n,2) rectified pixels; image_wh (width, height) pixels. Twice:
+    matches are searched within radius_px, the pose refined on all of them, then on those
+    within reproj_px of it; the support is the count within reproj_px of the final pose, its
+    spread their convex hull over the image area."""
     Kd = K.astype(np.float64)
     T_q_c = np.linalg.inv(np.asarray(T_cand_query, np.float64))
     keep, img = np.zeros(0, bool), np.zeros((0, 2))
