@@ -24,7 +24,9 @@ from slam.global_pose_graph import GlobalPoseGraph
 from slam.loop_closure import (
     LoopCandidate,
     LoopDetector,
-    guided_support,
+    depth_agreement,
+    guided_fit,
+    hull_fraction,
     projected_support,
     verify_pnp,
 )
@@ -57,6 +59,11 @@ class MapParams:
     # each; a query with fewer neighbours on the edge needs all of them). 0: off. Measured
     # on 12 stores (2 of 3, ≥ 20): refused 5 of 8 wrong and 57 of 911 right hypotheses and
     # doubled a drifting run's edge-map error, so it stays off
+    # depth agreement of the support with the query's own stereo depth (disparity within
+    # `loop_depth_tol_px`; slam.loop_closure.depth_agreement): a loop is refused when less
+    # than `loop_min_depth_agree` of its supporting matches agree. 0: off (diagnostic only)
+    loop_depth_tol_px: float = 2.0
+    loop_min_depth_agree: float = 0.0
     loop_validate: int = 3
     loop_validate_matches: int = 30
     loop_min_validated: int = 0
@@ -98,7 +105,7 @@ class DeviceMap:
         # by the consistency check (a hypothesis can be accepted by a later query)
         self.loop_stats = {"queries": 0, "retrieved": 0, "verified": 0, "accepted": 0,
                            "rejected_spread": 0, "rejected_support": 0,
-                           "rejected_validation": 0}
+                           "rejected_validation": 0, "rejected_depth": 0}
         self._wanted: dict[int, dict[int, int]] = {}   # absent kf -> {kf on edge: points}
         self._covis: dict[int, dict[int, int]] = {}    # kf -> {kf on edge: shared points}
         self.version = 0
@@ -228,12 +235,20 @@ class DeviceMap:
             self.loop_stats["rejected_spread"] += 1
             return None
         T, support, s_spread, nbr = res[0], -1, -1.0, ()
+        agree, bias = float("nan"), float("nan")
         if self.p.loop_guided:
             X, D = self._window_points(cand_id, est)
-            T, support, s_spread = guided_support(res[0], q.keypoints, q.descriptors, X, D, K,
-                                                  (q.width, q.height))
+            T_q_c, pi, qi = guided_fit(res[0], q.keypoints, q.descriptors, X, D, K,
+                                       (q.width, q.height))
+            T, support = np.linalg.inv(T_q_c), int(qi.size)
+            s_spread = hull_fraction(q.keypoints[qi].astype(np.float64), q.width, q.height)
+            agree, bias, _ = depth_agreement(T_q_c, X[pi], q.depth[qi].astype(np.float64),
+                                             q.fx, q.baseline_m, self.p.loop_depth_tol_px)
             if s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
+                return None
+            if self.p.loop_min_depth_agree > 0 and not agree >= self.p.loop_min_depth_agree:
+                self.loop_stats["rejected_depth"] += 1
                 return None
             if self.p.loop_min_validated > 0:
                 nbr = tuple(self._neighbour_support(q.kf_id, T, X, D, est))
@@ -242,7 +257,8 @@ class DeviceMap:
                     self.loop_stats["rejected_validation"] += 1
                     return None
         return LoopCandidate(cand_id, q.kf_id, T, inliers=res[1], votes=votes, spread=res[2],
-                             support=support, support_spread=s_spread, neighbour_support=nbr)
+                             support=support, support_spread=s_spread, neighbour_support=nbr,
+                             depth_agree=agree, depth_bias_px=bias)
 
     def _best_covisible(self, kf_id: int, est: dict[int, np.ndarray], n: int) -> list[int]:
         """Up to n keyframes on the edge sharing the most points with kf_id (estimated ones)."""

@@ -406,7 +406,8 @@ def _loop_audit(args: argparse.Namespace) -> int:
               f"verified {f.get('verified', '?')} accepted {f.get('accepted', '?')} "
               f"(refused: spread {f.get('rejected_spread', 0)}, "
               f"support {f.get('rejected_support', 0)}, "
-              f"validation {f.get('rejected_validation', 0)})")
+              f"validation {f.get('rejected_validation', 0)}, "
+              f"depth {f.get('rejected_depth', 0)})")
         c = r.get("coverage")
         if c:
             print(f"  edge keyframes span {c['first_kf_s']:.1f}-{c['last_kf_s']:.1f} s of "

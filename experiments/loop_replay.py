@@ -51,6 +51,8 @@ class ReplayedLoop:
     support: int = -1             # guided matches of the candidate's window (-1: not computed)
     support_spread: float = -1.0  # their image coverage (query view)
     neighbour_support: tuple[int, ...] = ()   # in the query's covisible keyframes
+    depth_agree: float = float("nan")     # share of the support at the query's stereo depth
+    depth_bias_px: float = float("nan")   # median disparity, loop − query stereo (px)
 
     def wrong(self, wrong_m: float, wrong_deg: float) -> bool | None:
         """True/False by the thresholds; None when not judged (no ground truth)."""
@@ -149,7 +151,8 @@ def _record(m: Any, est: dict[int, np.ndarray], lc: Any, t0_ns: int) -> Replayed
                         path_length(m, est, lc.cand_id, lc.query_id), lc.spread,
                         lc.T_cand_query, support=lc.support,
                         support_spread=lc.support_spread,
-                        neighbour_support=lc.neighbour_support)
+                        neighbour_support=lc.neighbour_support,
+                        depth_agree=lc.depth_agree, depth_bias_px=lc.depth_bias_px)
 
 
 def _T_w_b(gt: PoseArrays, t_s: np.ndarray, max_dt_s: float) -> dict[int, np.ndarray]:
@@ -226,6 +229,7 @@ def summary_row(name: str, result: ReplayResult, loops: Sequence[ReplayedLoop],
             "refused_spread": st.get("rejected_spread", 0),
             "refused_support": st.get("rejected_support", 0),
             "refused_validation": st.get("rejected_validation", 0),
+            "refused_depth": st.get("rejected_depth", 0),
             "verified": st.get("verified", 0),
             "verified_wrong": sum(lc.wrong(j.wrong_m, j.wrong_deg) is True for lc in verified),
             "accepted": len(loops),
@@ -242,15 +246,16 @@ def _f(x: Any, nd: int = 3) -> str:
 
 def markdown(title: str, rows: Sequence[dict[str, Any]]) -> str:
     """The rows of one store as a markdown table under `title`."""
-    head = ("| variant | kfs | queries | retrieved | refused (spread / support / validation) "
-            "| verified | "
+    head = ("| variant | kfs | queries | retrieved "
+            "| refused (spread / support / validation / depth) | verified | "
             "accepted | wrong | worst err [m / °] | edge-map ATE [m] | s |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [f"**{title}**", "", head]
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['keyframes']} | {r['queries']} | {r['retrieved']} | "
-            f"{r['refused_spread']} / {r['refused_support']} / {r['refused_validation']} | "
+            f"{r['refused_spread']} / {r['refused_support']} / {r['refused_validation']} / "
+            f"{r.get('refused_depth', 0)} | "
             f"{r['verified']} ({r['verified_wrong']} wrong) | {r['accepted']} | {r['wrong']}"
             f"{' (+' + str(r['unjudged']) + ' unjudged)' if r['unjudged'] else ''} | "
             f"{_f(r['worst_err_m'])} / {_f(r['worst_err_deg'], 1)} | "
@@ -263,11 +268,14 @@ def wrong_table(loops: Sequence[ReplayedLoop], j: Judgement = Judgement()) -> st
     bad = [lc for lc in loops if lc.wrong(j.wrong_m, j.wrong_deg)]
     if not bad:
         return ""
-    lines = ["| cand → query [s] | inliers | spread | support | path [m] | "
-             "correction [m / °] | error [m / °] |", "|---|---|---|---|---|---|---|"]
+    lines = ["| cand → query [s] | inliers | spread | support (spread) | depth agree "
+             "(bias px) | path [m] | correction [m / °] | error [m / °] |",
+             "|---|---|---|---|---|---|---|---|"]
     for lc in bad:
         lines.append(f"| {lc.t_cand_s:.1f} → {lc.t_query_s:.1f} | {lc.inliers} | "
-                     f"{lc.spread:.3f} | {lc.support if lc.support >= 0 else '–'} | "
+                     f"{lc.spread:.3f} | {lc.support if lc.support >= 0 else '–'} "
+                     f"({lc.support_spread:.3f}) | {lc.depth_agree:.2f} "
+                     f"({lc.depth_bias_px:+.2f}) | "
                      f"{lc.path_m:.1f} | {lc.corr_m:.2f} / {lc.corr_deg:.1f} | "
                      f"{_f(lc.err_m, 2)} / "
                      f"{_f(lc.err_deg, 1)} |")

@@ -52,6 +52,8 @@ class LoopCandidate:
     support_spread: float = -1.0   # their convex hull / image area (query view)
     neighbour_support: tuple[int, ...] = ()   # window points explained in the query's
                                               # covisible keyframes (validation on only)
+    depth_agree: float = float("nan")   # share of the support at the query's stereo depth
+    depth_bias_px: float = float("nan")  # median disparity, loop − query stereo (px)
 
 
 def hull_fraction(px: np.ndarray, width: int, height: int) -> float:
@@ -234,19 +236,19 @@ def _refine(T_q_c: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray
     return T
 
 
-def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
-                   pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
-                   image_wh: tuple[int, int], radius_px: float = 8.0, max_hamming: int = 50,
-                   reproj_px: float = 3.0) -> tuple[np.ndarray, int, float]:
-    """(refined T_cand_query, support, support spread) of a PnP loop (module doc). pts_cam
-    (m,3): the window's points in the candidate camera frame (metres), pts_desc (m,32) their
-    descriptors; query_kp (n,2) rectified pixels; image_wh (width, height) pixels. Twice:
-    matches are searched within radius_px, the pose refined on all of them, then on those
-    within reproj_px of it; the support is the count within reproj_px of the final pose, its
-    spread their convex hull over the image area."""
+def guided_fit(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
+               pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
+               image_wh: tuple[int, int], radius_px: float = 8.0, max_hamming: int = 50,
+               reproj_px: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(refined T_q_c (q ← c), point indices, query keypoint indices) of the support of a PnP
+    loop (module doc; arguments as `guided_support`). Twice: matches are searched within
+    radius_px, the pose refined on all of them, then on those within reproj_px of it; the
+    support is the matches within reproj_px of the final pose (empty when OpenCV fails)."""
     Kd = K.astype(np.float64)
     T_q_c = np.linalg.inv(np.asarray(T_cand_query, np.float64))
-    keep, img = np.zeros(0, bool), np.zeros((0, 2))
+    empty = np.zeros(0, np.int64)
+    pi = qi = empty
+    keep = np.zeros(0, bool)
     for _ in range(2):          # match, refine on all matches, then on those within reproj_px
         pi, qi = guided_matches(T_q_c, query_kp, query_desc, pts_cam, pts_desc, Kd, image_wh,
                                 radius_px, max_hamming)
@@ -255,11 +257,49 @@ def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: n
         for _ in range(2):
             T_new = _refine(T_q_c, obj[keep], img[keep], Kd) if keep.sum() >= 6 else None
             if T_new is None:
-                return np.linalg.inv(T_q_c), 0, 0.0
+                return T_q_c, empty, empty
             T_q_c = T_new
             uv, _ = _project(T_q_c, obj, Kd)
             keep = np.linalg.norm(uv - img, axis=1) < reproj_px
-    return np.linalg.inv(T_q_c), int(keep.sum()), hull_fraction(img[keep], *image_wh)
+    return T_q_c, pi[keep], qi[keep]
+
+
+def guided_support(T_cand_query: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
+                   pts_cam: np.ndarray, pts_desc: np.ndarray, K: np.ndarray,
+                   image_wh: tuple[int, int], radius_px: float = 8.0, max_hamming: int = 50,
+                   reproj_px: float = 3.0) -> tuple[np.ndarray, int, float]:
+    """(refined T_cand_query, support, support spread) of a PnP loop (module doc; `guided_fit`).
+    pts_cam (m,3): the window's points in the candidate camera frame (metres), pts_desc
+    (m,32) their descriptors; query_kp (n,2) rectified pixels; image_wh (width, height)
+    pixels. The spread is the support's convex hull over the image area."""
+    T_q_c, _, qi = guided_fit(T_cand_query, query_kp, query_desc, pts_cam, pts_desc, K,
+                              image_wh, radius_px, max_hamming, reproj_px)
+    return (np.linalg.inv(T_q_c), int(qi.size),
+            hull_fraction(query_kp[qi].astype(np.float64), *image_wh))
+
+
+def depth_agreement(T_q_c: np.ndarray, pts_cam: np.ndarray, query_depth: np.ndarray,
+                    fx: float, baseline_m: float, tol_px: float = 2.0
+                    ) -> tuple[float, float, int]:
+    """How well a loop pose agrees with the query's own stereo depth: (share of matches whose
+    disparity under the loop, fx·b / z, is within tol_px of the query's measured one, median
+    signed disparity difference predicted − measured in px, matches with a query depth).
+    pts_cam (m,3): the matched window points (candidate frame, metres); query_depth (m,):
+    the matched query keypoints' stereo depth (metres, NaN: none). A place fitted on a copy of
+    its texture at another scale projects right but lies at the wrong depth. (NaN, NaN, 0)
+    without matches that have a depth."""
+    ok = np.isfinite(query_depth) & (query_depth > 0)
+    if not np.any(ok):
+        return float("nan"), float("nan"), 0
+    P = pts_cam[ok] @ T_q_c[:3, :3].T + T_q_c[:3, 3]
+    front = P[:, 2] > 1e-3
+    if not np.any(front):
+        return 0.0, float("nan"), int(ok.sum())
+    d_pred = fx * baseline_m / P[front, 2]
+    d_meas = fx * baseline_m / query_depth[ok][front]
+    diff = d_pred - d_meas
+    return (float(np.sum(np.abs(diff) < tol_px)) / int(ok.sum()), float(np.median(diff)),
+            int(ok.sum()))
 
 
 def projected_support(T_q_c: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,

@@ -186,3 +186,43 @@ def test_geometric_validation_checks_the_query_neighbours_and_counts_refusals() 
         strict.insert(msg)
     assert strict.loop_stats["verified"] == 0
     assert strict.loop_stats["rejected_validation"] == len(verified)
+
+
+def test_depth_agreement_tells_a_scaled_copy_from_the_place() -> None:
+    from slam.loop_closure import depth_agreement
+
+    rng = np.random.default_rng(11)
+    X, _ = _scene(rng, 200)
+    T_q_c = _pose(rng, 0.3, 6.0)
+    z_true = (X @ T_q_c[:3, :3].T + T_q_c[:3, 3])[:, 2]
+    fx, b = float(K[0, 0]), 0.11
+    noisy = fx * b / (fx * b / z_true + rng.normal(0, 0.5, z_true.size))   # 0.5 px stereo
+    share, bias, n = depth_agreement(T_q_c, X, noisy, fx, b)
+    assert n == 200 and share > 0.95 and abs(bias) < 0.2
+    # a copy of the place 15 % larger: the pose that projects it the same stands 15 % farther
+    S = np.diag([1.15, 1.15, 1.15, 1.0])
+    T_copy = S @ T_q_c @ np.linalg.inv(S)
+    uv_place, uv_copy = _project(T_q_c, X), _project(T_copy, X * 1.15)
+    assert np.allclose(uv_place, uv_copy)
+    share_c, bias_c, _ = depth_agreement(T_copy, X * 1.15, noisy, fx, b)
+    # predicted disparity 13 % too small: 0.8 px at 8 m, 3.2 px at 2 m
+    assert share_c < share - 0.15 and bias_c < -1.0
+    nodepth = np.full(200, np.nan)
+    assert depth_agreement(T_q_c, X, nodepth, fx, b)[2] == 0
+
+
+def test_edge_map_loops_on_real_revisits_agree_with_the_query_depth() -> None:
+    msgs = upload_messages()
+    m = DeviceMap("dev0")
+    verified = []
+    for msg in msgs:
+        m.insert(msg)
+        verified += m.last_verified
+        m.optimise(1)
+    assert verified and all(lc.depth_agree > 0.7 for lc in verified)
+    assert all(abs(lc.depth_bias_px) < 0.5 for lc in verified)
+    strict = DeviceMap("dev0", MapParams(loop_min_depth_agree=1.01))
+    for msg in msgs:
+        strict.insert(msg)
+    assert strict.loop_stats["verified"] == 0
+    assert strict.loop_stats["rejected_depth"] == len(verified)
