@@ -61,9 +61,14 @@ class MapParams:
     # doubled a drifting run's edge-map error, so it stays off
     # depth agreement of the support with the query's own stereo depth (disparity within
     # `loop_depth_tol_px`; slam.loop_closure.depth_agreement): a loop is refused when less
-    # than `loop_min_depth_agree` of its supporting matches agree. 0: off (diagnostic only)
+    # than `loop_min_depth_agree` of its supporting matches agree, or when their median
+    # disparity (loop − query stereo) is off by more than `loop_max_depth_bias_px`. 0: off.
+    # Measured on 8 kept V102 stores (496 hypotheses): the share does not separate (wrong
+    # 0.84-1.00, right from 0.983); the bias does in part (wrong to -0.47 px, 17 of 25 below
+    # -0.15; right -0.14..+0.22) but with too little margin to turn on
     loop_depth_tol_px: float = 2.0
     loop_min_depth_agree: float = 0.0
+    loop_max_depth_bias_px: float = 0.0
     loop_validate: int = 3
     loop_validate_matches: int = 30
     loop_min_validated: int = 0
@@ -247,7 +252,9 @@ class DeviceMap:
             if s_spread < self.p.loop_min_support_spread:
                 self.loop_stats["rejected_support"] += 1
                 return None
-            if self.p.loop_min_depth_agree > 0 and not agree >= self.p.loop_min_depth_agree:
+            if (self.p.loop_min_depth_agree > 0 and not agree >= self.p.loop_min_depth_agree) \
+                    or (self.p.loop_max_depth_bias_px > 0
+                        and not abs(bias) <= self.p.loop_max_depth_bias_px):
                 self.loop_stats["rejected_depth"] += 1
                 return None
             if self.p.loop_min_validated > 0:

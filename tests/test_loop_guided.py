@@ -226,3 +226,13 @@ def test_edge_map_loops_on_real_revisits_agree_with_the_query_depth() -> None:
         strict.insert(msg)
     assert strict.loop_stats["verified"] == 0
     assert strict.loop_stats["rejected_depth"] == len(verified)
+    # the bias bound: just above the largest |bias| keeps every loop, just below refuses one
+    worst = max(abs(lc.depth_bias_px) for lc in verified)
+    for bound, refused in ((worst * 1.01, 0), (worst * 0.99, 1)):
+        b = DeviceMap("dev0", MapParams(loop_max_depth_bias_px=bound))
+        for msg in msgs:
+            b.insert(msg)
+            b.optimise(1)
+        assert b.loop_stats["rejected_depth"] >= refused
+        if refused == 0:
+            assert b.loop_stats["verified"] == len(verified)
