@@ -139,10 +139,11 @@ def test_cli_prints_a_table_per_store(store: Path, tmp_path: Path,
                  "--variant", "strict:map.loop_min_support_spread=0.99", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| as-is |" in text and "| off |" in text and "edge-map ATE" in text
-    assert "refused (spread / support / validation)" in text
+    assert "refused (spread / support / validation / depth)" in text
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [r["variant"] for r in rows] == ["as-is", "off", "strict"]
     assert rows[2]["verified"] == [] and rows[2]["refused_support"] > 0
+    assert all(r["refused_depth"] == 0 for r in rows)   # the depth check is off by default
     assert rows[0]["accepted"] == len(rows[0]["loops"]) > 0 and rows[1]["accepted"] == 0
     assert all(h["support"] > 0 for h in rows[0]["verified"])   # guided matching ran
     assert main(["loop-replay", str(tmp_path / "none.sqlite"), "--sequence",
