@@ -128,18 +128,22 @@ def test_a_pose_fitted_on_one_patch_has_little_support() -> None:
     assert np.allclose(T_right, np.linalg.inv(T_q_c), atol=0.05)
 
 
+def _replay_loops(params: MapParams | None = None) -> tuple[DeviceMap, list]:
+    """A fresh edge map fed euroc-micro's uploads (at ground truth) in order, optimised once
+    after each as the edge does; (the map, every PnP-verified loop in order)."""
+    m = DeviceMap("dev0", params)
+    out = []
+    for msg in upload_messages():
+        m.insert(msg)
+        out += m.last_verified
+        m.optimise(1)
+    return m, out
+
+
 def test_edge_map_refines_loops_on_real_revisits_and_refuses_unsupported_ones() -> None:
     msgs = upload_messages()             # uploads at ground truth: locally exact windows
     gt = {m.kf_id: m.T_w_c.copy() for m in msgs}
-
-    def loops(params: MapParams) -> tuple[DeviceMap, list]:
-        m = DeviceMap("dev0", params)
-        out = []
-        for msg in msgs:
-            m.insert(msg)
-            out += m.last_verified
-            m.optimise(1)
-        return m, out
+    loops = _replay_loops
 
     def err(lc) -> float:
         T_gt = np.linalg.inv(gt[lc.cand_id]) @ gt[lc.query_id]
@@ -173,12 +177,7 @@ def test_projected_support_counts_the_points_a_fixed_pose_explains() -> None:
 def test_geometric_validation_checks_the_query_neighbours_and_counts_refusals() -> None:
     msgs = upload_messages()
     assert DeviceMap("dev0").p.loop_min_validated == 0          # off by default
-    m = DeviceMap("dev0", MapParams(loop_min_validated=1, loop_validate_matches=0))  # measure
-    verified = []
-    for msg in msgs:
-        m.insert(msg)
-        verified += m.last_verified
-        m.optimise(1)
+    _, verified = _replay_loops(MapParams(loop_min_validated=1, loop_validate_matches=0))
     assert verified and all(len(lc.neighbour_support) >= 1 for lc in verified)
     assert all(max(lc.neighbour_support) >= 30 for lc in verified)   # neighbours see it too
     strict = DeviceMap("dev0", MapParams(loop_min_validated=3, loop_validate_matches=10**6))
@@ -213,12 +212,7 @@ def test_depth_agreement_tells_a_scaled_copy_from_the_place() -> None:
 
 def test_edge_map_loops_on_real_revisits_agree_with_the_query_depth() -> None:
     msgs = upload_messages()
-    m = DeviceMap("dev0")
-    verified = []
-    for msg in msgs:
-        m.insert(msg)
-        verified += m.last_verified
-        m.optimise(1)
+    _, verified = _replay_loops()
     assert verified and all(lc.depth_agree > 0.7 for lc in verified)
     assert all(abs(lc.depth_bias_px) < 0.5 for lc in verified)
     strict = DeviceMap("dev0", MapParams(loop_min_depth_agree=1.01))
@@ -229,10 +223,7 @@ def test_edge_map_loops_on_real_revisits_agree_with_the_query_depth() -> None:
     # the bias bound: just above the largest |bias| keeps every loop, just below refuses one
     worst = max(abs(lc.depth_bias_px) for lc in verified)
     for bound, refused in ((worst * 1.01, 0), (worst * 0.99, 1)):
-        b = DeviceMap("dev0", MapParams(loop_max_depth_bias_px=bound))
-        for msg in msgs:
-            b.insert(msg)
-            b.optimise(1)
+        b, _ = _replay_loops(MapParams(loop_max_depth_bias_px=bound))
         assert b.loop_stats["rejected_depth"] >= refused
         if refused == 0:
             assert b.loop_stats["verified"] == len(verified)
