@@ -289,17 +289,15 @@ def depth_agreement(T_q_c: np.ndarray, pts_cam: np.ndarray, query_depth: np.ndar
     its texture at another scale projects right but lies at the wrong depth. (NaN, NaN, 0)
     without matches that have a depth."""
     ok = np.isfinite(query_depth) & (query_depth > 0)
-    if not np.any(ok):
+    n = int(ok.sum())
+    if n == 0:
         return float("nan"), float("nan"), 0
     P = pts_cam[ok] @ T_q_c[:3, :3].T + T_q_c[:3, 3]
     front = P[:, 2] > 1e-3
     if not np.any(front):
-        return 0.0, float("nan"), int(ok.sum())
-    d_pred = fx * baseline_m / P[front, 2]
-    d_meas = fx * baseline_m / query_depth[ok][front]
-    diff = d_pred - d_meas
-    return (float(np.sum(np.abs(diff) < tol_px)) / int(ok.sum()), float(np.median(diff)),
-            int(ok.sum()))
+        return 0.0, float("nan"), n
+    diff = fx * baseline_m / P[front, 2] - fx * baseline_m / query_depth[ok][front]
+    return float(np.sum(np.abs(diff) < tol_px)) / n, float(np.median(diff)), n
 
 
 def projected_support(T_q_c: np.ndarray, query_kp: np.ndarray, query_desc: np.ndarray,
