@@ -129,6 +129,30 @@ class RunConfig:
 
 
 @dataclass
+class EdgeMapConfig:
+    """Loop-closing parameters of the edge's global map (edge.global_map.MapParams, where each
+    is explained and its default measured). Unset (None): MapParams' default. Used by the
+    in-process edge (`run.edge = inproc`), so a sweep or an A/B can vary loop checks live
+    without a commit; the compose edge service keeps MapParams' defaults."""
+
+    detect_loops: bool | None = None
+    loop_min_inliers: int | None = None          # PnP inliers of a loop hypothesis
+    loop_min_spread: float | None = None         # share of the image the inliers cover
+    loop_guided: bool | None = None              # guided matching of the candidate's window
+    loop_window: int | None = None               # keyframes in that window
+    loop_min_support_spread: float | None = None  # share of the image the support covers
+    loop_depth_tol_px: float | None = None       # disparity agreement tolerance, px
+    loop_min_depth_agree: float | None = None    # 0: off
+    loop_max_depth_bias_px: float | None = None  # |median disparity bias| bound, px; 0: off
+    loop_min_validated: int | None = None        # geometric validation; 0: off
+    consistency_window: int | None = None        # queries a second hypothesis may come from
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields that are set, by MapParams name."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+@dataclass
 class ZenohConfig:
     """Zenoh endpoints: data session (through netem) and telemetry session (management net)."""
 
@@ -149,6 +173,7 @@ class Config:
     upload: UploadConfig = field(default_factory=UploadConfig)
     run: RunConfig = field(default_factory=RunConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    edge_map: EdgeMapConfig = field(default_factory=EdgeMapConfig)
 
     def local_map_sizes(self, mode: str) -> tuple[int, int]:
         """(l_loc, l_f) for `mode` ('stereo' or 'stereo-inertial')."""
@@ -203,6 +228,9 @@ def _check_ranges(cfg: Config) -> None:
         (run.imu_max_gap_s > 0, "run.imu_max_gap_s must be > 0"),
         (run.imu_noise_scale > 0, "run.imu_noise_scale must be > 0"),
     ]
+    for key, val in cfg.edge_map.overrides().items():
+        if not isinstance(val, bool) and val < 0:
+            checks.append((False, f"edge_map.{key} must be ≥ 0"))
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)

@@ -64,8 +64,10 @@ class MapParams:
     # than `loop_min_depth_agree` of its supporting matches agree, or when their median
     # disparity (loop − query stereo) is off by more than `loop_max_depth_bias_px`. 0: off.
     # Measured on 8 kept V102 stores (496 hypotheses): the share does not separate (wrong
-    # 0.84-1.00, right from 0.983); the bias does in part (wrong to -0.47 px, 17 of 25 below
-    # -0.15; right -0.14..+0.22) but with too little margin to turn on
+    # 0.84-1.00, right from 0.983); the bias does in part (wrong -1.41..+0.17 px, 17 of 25 below
+    # -0.15; right -0.14..+0.22) but with too little margin to turn on, and not elsewhere:
+    # on 8 V103/room1/room6 stores 3 of 13 wrong hypotheses have |bias| > 0.15 (10 within
+    # 0.12 of 0) and 1 of 442 right ones; 0.15 refused none of the 3 wrong loops accepted
     loop_depth_tol_px: float = 2.0
     loop_min_depth_agree: float = 0.0
     loop_max_depth_bias_px: float = 0.0

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from device.upload_message import CameraInfo
 from device.uploader import Uploader
+from edge.global_map import MapParams
 from edge.service import EdgeParams, EdgeService
 from edge.store import EdgeStore
 from wire.inproc import InProcLink
@@ -83,15 +85,17 @@ class InProcEdgeLink:
     @classmethod
     def from_config(cls, cfg: Any, camera: CameraInfo, telemetry: TelemetrySink | None = None,
                     store_path: str | Path | None = None) -> InProcEdgeLink:
-        """From adaptslam.config.Config (link, upload, selection, run, zenoh sections)."""
+        """From adaptslam.config.Config (link, upload, selection, run, zenoh, edge_map sections)."""
         up, down = load_link_traces(cfg)
+        edge_params = EdgeParams(map=replace(MapParams(), **cfg.edge_map.overrides()))
         return cls(camera, up=up, down=down, share=cfg.link.share,
                    delay_s=cfg.link.delay_ms / 1e3, window_s=cfg.upload.window_s,
                    budget=cfg.upload.budget, policy_name=cfg.upload.policy,
                    selection_cfg=cfg.selection, inertial=cfg.run.mode == "stereo-inertial",
                    device_id=cfg.zenoh.device_id, store_path=store_path, telemetry=telemetry,
                    kf_fraction=cfg.upload.kf_fraction, threaded=bool(cfg.run.realtime),
-                   candidate_horizon_s=cfg.upload.candidate_horizon_s)
+                   candidate_horizon_s=cfg.upload.candidate_horizon_s,
+                   edge_params=edge_params)
 
     def attach_pose_lock(self, lock: Any) -> None:
         """See device.uploader.Uploader.attach_pose_lock."""

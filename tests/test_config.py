@@ -32,6 +32,9 @@ def test_yaml_and_overrides(tmp_path: Path) -> None:
         ({"link": {"share": 2.0}}, "link.share"),
         ({"run": {"mode": "mono"}}, "run.mode"),
         ({"run": {"policy": "best"}}, "run.policy"),
+        ({"edge_map": {"loop_min_spread": -0.1}}, "edge_map.loop_min_spread"),
+        ({"edge_map": {"loop_guided": "yes"}}, "edge_map.loop_guided"),
+        ({"edge_map": {"loop_top": 3}}, "edge_map.loop_top"),
     ],
 )
 def test_bad_values_name_the_field(values: dict, field: str) -> None:
@@ -52,3 +55,24 @@ def test_shared_root_env_override(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     monkeypatch.setenv("ADAPTSLAM_SHARED", str(tmp_path / "missing"))
     with pytest.raises(FileNotFoundError, match="missing"):
         shared_root()
+
+
+def test_edge_map_fields_are_map_params() -> None:
+    """Every edge_map field names a MapParams field of the same type; unset means its default."""
+    import dataclasses
+    import typing
+
+    from adaptslam.config import EdgeMapConfig
+    from edge.global_map import MapParams
+
+    defaults = MapParams()
+    hints = typing.get_type_hints(MapParams)
+    for f in dataclasses.fields(EdgeMapConfig):
+        assert f.name in hints, f.name
+        assert typing.get_type_hints(EdgeMapConfig)[f.name] == hints[f.name] | None, f.name
+        assert getattr(EdgeMapConfig(), f.name) is None
+        assert hasattr(defaults, f.name)
+    assert Config().edge_map.overrides() == {}
+    cfg = load_config(None, ["edge_map.loop_max_depth_bias_px=0.15", "edge_map.loop_guided=false"])
+    assert cfg.edge_map.overrides() == {"loop_max_depth_bias_px": 0.15, "loop_guided": False}
+    assert cfg.to_dict()["edge_map"]["loop_max_depth_bias_px"] == 0.15

@@ -94,3 +94,22 @@ def test_paced_device_runs_the_inproc_edge_beside_tracking(tmp_path) -> None:
     assert set(up.edge_poses) == set(up.acked)
     # the loop's edge calls are announcements now: the work is the worker's
     assert summary["latency_ms"]["edge_link"]["p99"] < 20.0, summary["latency_ms"]["edge_link"]
+
+
+def test_edge_map_config_reaches_the_inproc_edge() -> None:
+    """`edge_map.*` overrides become the in-process edge's MapParams; unset ones keep theirs."""
+    from edge.global_map import MapParams
+
+    cfg = load_config(None, ["run.sequence=euroc-micro", "run.edge=inproc",
+                             "edge_map.loop_max_depth_bias_px=0.15",
+                             "edge_map.loop_min_spread=0"])
+    seq = load_sequence(cfg.run.sequence)
+    cam, _ = camera_of(seq)
+    link = InProcEdgeLink.from_config(cfg, CameraInfo.from_camera(cam))
+    try:
+        p = link.edge.p.map
+        assert (p.loop_max_depth_bias_px, p.loop_min_spread) == (0.15, 0.0)
+        assert p.loop_min_support_spread == MapParams().loop_min_support_spread
+        assert link.edge._device("dev0").p is p          # the map a device gets uses them
+    finally:
+        link.close()
