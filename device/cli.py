@@ -102,6 +102,10 @@ def build_edge_link(cfg: Any, cam: Any, telemetry: Any, imu: Any = None,
                          "a zenoh edge keeps its own store)")
     if cfg.run.edge == "none":
         return None, []
+    if cfg.run.edge == "zenoh" and cfg.edge_map.overrides():
+        raise ValueError(f"edge_map.{next(iter(cfg.edge_map.overrides()))} is set, but a zenoh "
+                         "edge is its own service and keeps MapParams' defaults (edge_map.* "
+                         "applies to --edge inproc only)")
     from device.upload_message import CameraInfo
 
     info = CameraInfo.from_camera(cam, imu if cfg.run.mode == "stereo-inertial" else None)

@@ -113,3 +113,13 @@ def test_edge_map_config_reaches_the_inproc_edge() -> None:
         assert link.edge._device("dev0").p is p          # the map a device gets uses them
     finally:
         link.close()
+
+
+def test_edge_map_config_is_refused_for_a_zenoh_edge() -> None:
+    """A zenoh edge is a separate service with MapParams' defaults: edge_map.* is an error."""
+    from device.cli import build_edge_link
+
+    cfg = load_config(None, ["run.edge=zenoh", "edge_map.loop_min_spread=0.1",
+                             "zenoh.data_connect=[tcp/127.0.0.1:7447]"])
+    with pytest.raises(ValueError, match=r"edge_map\.loop_min_spread"):
+        build_edge_link(cfg, None, None)
