@@ -1,6 +1,9 @@
 """Results archive: the complete runs of a results store as JSON lines, one run per line,
-committed under docs/results/<sweep>.jsonl so that trials accumulate across sessions and
-machines (the store, <results>/results.sqlite, lives and dies with one machine).
+committed under docs/results/ so that trials accumulate across sessions and machines (the
+store, <results>/results.sqlite, lives and dies with one machine). One file per sweep and code
+revision, <sweep>@<rev12>.jsonl (export_sweep), keeps every file far below the 2 MB a
+committed file may hold; a legacy <sweep>.jsonl holding several revisions is split on the next
+export and removed once its lines are all in the per-revision files.
 
 Line format (ARCHIVE_VERSION 1), keys sorted:
     {"archive_version": 1,
@@ -121,15 +124,65 @@ def export_runs(store: ResultsStore, path: Path, run_ids: Iterable[str]) -> Merg
         else:
             count.replaced += 1
         have[rid] = rec
-    lines = sorted(have.values(), key=lambda r: (str(r["run"]["created_utc"]),
-                                                 r["run"]["run_id"]))
+    _write_lines(path, list(have.values()))
+    return count
+
+
+def archive_name(sweep: str, git_rev: str | None) -> str:
+    """File name of a sweep's runs at one code revision (first 12 hex digits; "norev" when
+    the run recorded none)."""
+    return f"{sweep}@{(git_rev or 'norev')[:12]}.jsonl"
+
+
+def sweep_files(folder: Path, sweep: str) -> list[Path]:
+    """The archive files of `sweep` in `folder`: the legacy <sweep>.jsonl and every
+    <sweep>@<rev>.jsonl."""
+    legacy = folder / f"{sweep}.jsonl"
+    return ([legacy] if legacy.exists() else []) + sorted(folder.glob(f"{sweep}@*.jsonl"))
+
+
+def export_sweep(store: ResultsStore, folder: Path, sweep: str,
+                 run_ids: Iterable[str]) -> tuple[MergeCount, list[Path]]:
+    """Merge the stored runs `run_ids` of `sweep` into its per-revision archive files in
+    `folder`, keeping every line already archived (from a legacy <sweep>.jsonl too). Returns
+    the count and the files written; a legacy file is removed only after every per-revision
+    file is written, so an interrupted export loses no line."""
+    olds = sweep_files(folder, sweep)
+    have: dict[str, dict[str, Any]] = {}
+    for f in olds:
+        for rec in read_archive(f):
+            have[rec["run"]["run_id"]] = rec
+    count = MergeCount()
+    for rid in run_ids:
+        rec = record(store, rid)
+        old = have.get(rid)
+        if old is None:
+            count.added += 1
+        elif _canon(old) == _canon(rec):
+            count.unchanged += 1
+        else:
+            count.replaced += 1
+        have[rid] = rec
+    by_file: dict[str, list[dict[str, Any]]] = {}
+    for rec in have.values():
+        by_file.setdefault(archive_name(sweep, rec["run"]["git_rev"]), []).append(rec)
+    written = [_write_lines(folder / name, recs) for name, recs in sorted(by_file.items())]
+    for f in olds:
+        if f not in written:      # the legacy file, or a revision file now empty (cannot be)
+            f.unlink()
+    return count, written
+
+
+def _write_lines(path: Path, recs: list[dict[str, Any]]) -> Path:
+    """Write `recs` to `path` atomically, sorted by (created_utc, run_id)."""
+    lines = sorted(recs, key=lambda r: (str(r["run"]["created_utc"]), r["run"]["run_id"]))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.writelines(_canon(r) + "\n" for r in lines)
     os.chmod(tmp, 0o644)                 # a file to commit, not mkstemp's private 0600
     os.replace(tmp, path)
-    return count
+    return path
 
 
 def import_runs(store: ResultsStore, path: Path) -> MergeCount:

@@ -77,8 +77,9 @@ def register(subparsers: Any) -> None:
         "results", help="carry sweep results across machines: export/import docs/results/*.jsonl",
         description=(
             "The results store (<results>/results.sqlite) stays on one machine. `export` merges "
-            "its complete sweep runs into one JSON-lines archive per sweep (default "
-            "docs/results/<sweep>.jsonl, meant to be committed); `import` adds archived runs to "
+            "its complete sweep runs into one JSON-lines archive per sweep and code revision "
+            "(default docs/results/<sweep>@<rev12>.jsonl, meant to be committed; a legacy "
+            "<sweep>.jsonl is split and removed); `import` adds archived runs to "
             "the store, so `adaptslam sweep NAME --trials N --snapshot-at REV` on a new machine "
             "runs only the trials still missing at revision REV, and `adaptslam paper-report` "
             "pools them. Importing never overwrites a run the store already holds. Export first "
@@ -93,7 +94,7 @@ def register(subparsers: Any) -> None:
     pa.add_argument("--sweeps", nargs="+", default=None, metavar="NAME",
                     help="export: only these sweeps (default every sweep in the store)")
     pa.add_argument("--out", type=Path, default=None,
-                    help="archive folder: export writes <OUT>/<sweep>.jsonl, import reads "
+                    help="archive folder: export writes <OUT>/<sweep>@<rev12>.jsonl, import reads "
                     "<OUT>/*.jsonl when no files are given (default docs/results)")
     pa.set_defaults(func=_results)
 
@@ -195,7 +196,7 @@ def _results(args: argparse.Namespace) -> int:
     from collections import defaultdict
 
     from adaptslam.paths import PROJECT_ROOT, results_root
-    from evaluation.archive import export_runs, import_runs
+    from evaluation.archive import export_sweep, import_runs
     from evaluation.store import ResultsStore
 
     db = _default_db(args.db, results_root())
@@ -213,7 +214,8 @@ def _results(args: argparse.Namespace) -> int:
             print(f"store: {db}")
             return 0
         if args.files:
-            raise ValueError("results export writes <out>/<sweep>.jsonl; give --out, not files")
+            raise ValueError("results export writes <out>/<sweep>@<rev>.jsonl; give --out, "
+                             "not files")
         from experiments.loop_audit import store_run_audits
 
         stored, bad = store_run_audits(st)     # the loop audit travels with the run
@@ -229,7 +231,8 @@ def _results(args: argparse.Namespace) -> int:
             raise ValueError(f"results export: no complete sweep runs in {db}"
                              + (f" for {', '.join(args.sweeps)}" if args.sweeps else ""))
         for sweep, ids in sorted(by_sweep.items()):
-            path = folder / f"{sweep}.jsonl"
-            c = export_runs(st, path, ids)
-            print(f"{path}: {c.added} runs added, {c.replaced} updated, {c.unchanged} unchanged")
+            c, files = export_sweep(st, folder, sweep, ids)
+            names = ", ".join(f.name for f in files)
+            print(f"{sweep}: {c.added} runs added, {c.replaced} updated, {c.unchanged} unchanged"
+                  f" -> {folder}/ {names}")
     return 0

@@ -7,7 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from evaluation.archive import ArchiveError, export_runs, import_runs, read_archive, record
+from evaluation.archive import (
+    ArchiveError,
+    export_runs,
+    export_sweep,
+    import_runs,
+    read_archive,
+    record,
+    sweep_files,
+)
 from evaluation.store import ResultsStore
 
 
@@ -102,9 +110,44 @@ def test_cli_export_writes_one_file_per_sweep_and_import_reads_them(tmp_path: Pa
 
     p = cli("export", "--db", str(tmp_path / "a.sqlite"), "--out", str(tmp_path / "arch"))
     assert p.returncode == 0, p.stderr
-    assert "2 runs added" in p.stdout and (tmp_path / "arch" / "fig6.jsonl").is_file()
+    assert "2 runs added" in p.stdout
+    assert (tmp_path / "arch" / f"fig6@{'a' * 12}.jsonl").is_file()
     p = cli("import", "--db", str(tmp_path / "b.sqlite"), "--out", str(tmp_path / "arch"))
     assert p.returncode == 0 and "2 runs added" in p.stdout, p.stderr
     (tmp_path / "bad.jsonl").write_text("{oops\n")
     p = cli("import", str(tmp_path / "bad.jsonl"), "--db", str(tmp_path / "b.sqlite"))
     assert p.returncode == 2 and "bad.jsonl:1: not JSON" in p.stderr
+
+
+def test_export_sweep_splits_a_legacy_file_per_revision_and_loses_no_line(
+        tmp_path: Path) -> None:
+    """A legacy <sweep>.jsonl of two revisions plus new runs of a third: every line ends in
+    its revision's file, the legacy file goes, and a second export changes nothing."""
+    folder = tmp_path / "arch"
+    old = _store(tmp_path / "old.sqlite", 2, rev="b" * 12)
+    older = _store(tmp_path / "older.sqlite", 3, rev="c" * 12)
+    export_runs(old, folder / "fig6.jsonl", [r["run_id"] for r in old.runs()])
+    export_runs(older, folder / "fig6.jsonl", [r["run_id"] for r in older.runs()])
+    new = _store(tmp_path / "new.sqlite", 2)
+    ids = [r["run_id"] for r in new.runs()]
+    c, files = export_sweep(new, folder, "fig6", ids)
+    assert c.added == 2
+    assert [f.name for f in files] == [f"fig6@{x * 12}.jsonl" for x in "abc"]
+    assert not (folder / "fig6.jsonl").exists()
+    assert [len(read_archive(f)) for f in files] == [2, 2, 3]
+    assert {r["run"]["git_rev"] for r in read_archive(files[2])} == {"c" * 12}
+    c, again = export_sweep(new, folder, "fig6", ids)
+    assert (c.added, c.unchanged, again) == (0, 2, files)
+    b = ResultsStore(tmp_path / "b.sqlite")
+    assert sum(import_runs(b, f).added for f in sweep_files(folder, "fig6")) == 7
+
+
+def test_export_sweep_refuses_a_malformed_legacy_file_and_keeps_it(tmp_path: Path) -> None:
+    folder = tmp_path / "arch"
+    folder.mkdir()
+    (folder / "fig6.jsonl").write_text("{oops\n")
+    new = _store(tmp_path / "new.sqlite", 1)
+    with pytest.raises(ArchiveError, match=r"fig6\.jsonl:1: not JSON"):
+        export_sweep(new, folder, "fig6", [r["run_id"] for r in new.runs()])
+    assert (folder / "fig6.jsonl").read_text() == "{oops\n"
+    assert list(folder.glob("fig6@*")) == []
