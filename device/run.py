@@ -122,6 +122,32 @@ def _ba_parts(lm_stats: list[LocalMapStats]) -> dict[str, Any]:
             "ba_parts_ms": {k: percentiles(e[k] for e in ok if k in e) for k in keys}}
 
 
+def local_mapping_lines(lm_stats: list[LocalMapStats]) -> str:
+    """One JSON line per processed keyframe, in processing order: its K_loc (`local`, the
+    new keyframe first) and K_fixed ids, the policy's uncertainty (−log det, None when the
+    policy has none), the fixed rule, what the BA did (points, observations, iterations,
+    GTSAM error before/after, outliers removed) and why it was skipped or failed. Written to
+    <out>/local_mapping.jsonl so windows of two policies can be compared keyframe by
+    keyframe."""
+    out = []
+    for s in lm_stats:
+        rec: dict[str, Any] = {"kf_id": s.kf_id, "local": s.local, "fixed": s.fixed,
+                               "unc": s.unc, "fixed_rule": s.fixed_rule,
+                               "selection_ms": round(s.selection_ms, 3),
+                               "ba_ms": round(s.ba_ms, 3), "skipped": s.skipped,
+                               "error": s.error}
+        if s.ba is not None:
+            b = s.ba
+            rec["ba"] = {"n_points": b.n_points, "n_observations": b.n_observations,
+                         "iterations": b.iterations, "initial_error": b.initial_error,
+                         "final_error": b.final_error, "outliers_removed": b.n_outliers_removed,
+                         "skipped": b.skipped,
+                         "rejected": str(b.extra.get("rejected", "")),
+                         "aborted": bool(b.extra.get("aborted", False))}
+        out.append(json.dumps(rec, default=float))
+    return "".join(line + "\n" for line in out)
+
+
 def frontend_cache_for(seq: Any, cam: Any, ex: Any, tracker: Any) -> Any:
     """device.frontend_cache.FrontEndCache keyed on everything the front end depends on."""
     from adaptslam.paths import cache_root
@@ -390,6 +416,7 @@ def run_device(cfg: Config, out_dir: Path, edge_link: Any | None = None,
     if record_graph is not None:
         atomic_write_text(Path(record_graph), json.dumps(graph_json(
             graph, kf_log, run.mode, cfg.selection.imu_weight, cfg.selection.min_covis_weight)))
+    atomic_write_text(out_dir / "local_mapping.jsonl", local_mapping_lines(lm_stats))
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=float))
     for name in ("relocalised", "rejected_jump", "reinit"):
         tel.emit("counter", seq_t if processed else 0.0,

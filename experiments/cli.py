@@ -37,6 +37,9 @@ def register(subparsers: Any) -> None:
                     help="restrict the upload constraints: unlimited, 80 (Mbit/s), foot1, 0.5")
     ps.add_argument("--modes", nargs="+", default=None, metavar="M",
                     help="restrict the SLAM modes: V (stereo), VI (stereo-inertial)")
+    ps.add_argument("--l-locs", nargs="+", type=int, default=None, metavar="N",
+                    help="restrict the local-map sizes of a sweep that varies them "
+                    "(fig3: 10 15 20 25 30)")
     ps.add_argument("--max-frames", type=int, default=None,
                     help="play only the first N frames (a reduced run; reported separately)")
     ps.add_argument("--edge", choices=("none", "inproc"), default=None,
@@ -225,7 +228,8 @@ def _sweep(args: argparse.Namespace) -> int:
     specs = sweep.expand(args.trials, tuple(args.sequences) if args.sequences else None,
                          tuple(args.policies) if args.policies else None, args.max_frames, edge,
                          tuple(args.constraints) if args.constraints else None,
-                         tuple(args.modes) if args.modes else None)
+                         tuple(args.modes) if args.modes else None,
+                         tuple(args.l_locs) if args.l_locs else None)
     db = _db(args.db)
     if args.dry_run:
         from experiments.eta import estimate

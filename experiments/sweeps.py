@@ -210,10 +210,12 @@ class Sweep:
     def expand(self, trials: int | None = None, sequences: tuple[str, ...] | None = None,
                policies: tuple[str, ...] | None = None, max_frames: int | None = None,
                edge: str | None = None, constraints: tuple[str, ...] | None = None,
-               modes: tuple[str, ...] | None = None) -> list[RunSpec]:
+               modes: tuple[str, ...] | None = None,
+               l_locs: tuple[int, ...] | None = None) -> list[RunSpec]:
         """All run specs, ordered trial-major (every cell gets trial 0 before any trial 1), so
         a partial sweep covers all cells with few trials first. Duplicate keys removed.
-        `modes` restricts the SLAM modes by short name (V, VI) or mode name."""
+        `modes` restricts the SLAM modes by short name (V, VI) or mode name; `l_locs` the
+        local-map sizes of a sweep that varies them (fig3)."""
         n = self.trials if trials is None else trials
         if n < 1:
             raise ValueError(f"sweep {self.name}: trials must be ≥ 1, got {n}")
@@ -238,7 +240,14 @@ class Sweep:
             if not mss or set(modes) - known:
                 raise ValueError(f"sweep {self.name}: modes {list(modes)} not in "
                                  f"{[m.short for m in self.modes]}")
-        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge, cons, mss)]
+        sizes = self.l_locs
+        if l_locs:
+            if not self.l_locs or set(l_locs) - set(self.l_locs):
+                raise ValueError(f"sweep {self.name}: l_loc {list(l_locs)} not in the sweep's "
+                                 f"local-map sizes {list(self.l_locs or ())}")
+            sizes = tuple(x for x in self.l_locs if x in l_locs)
+        cells = [c for c in self._cells(seqs, pols, max_frames, edge or self.edge, cons, mss,
+                                        sizes)]
         out: list[RunSpec] = []
         seen: set[str] = set()
         for trial in range(n):
@@ -250,12 +259,12 @@ class Sweep:
         return out
 
     def _cells(self, seqs: tuple[str, ...], pols: tuple[str, ...], max_frames: int | None,
-               edge: str, cons: tuple[Constraint, ...], modes: tuple[ModeSpec, ...]
-               ) -> list[RunSpec]:
+               edge: str, cons: tuple[Constraint, ...], modes: tuple[ModeSpec, ...],
+               l_locs: tuple[int, ...] | None) -> list[RunSpec]:
         cells = []
         for seq in seqs:
             for ms in modes:
-                for l_loc in self.l_locs or (ms.l_loc,):
+                for l_loc in l_locs or (ms.l_loc,):
                     for con in cons:
                         for pol in pols:
                             cells.append(self._spec(seq, ms, l_loc, con, pol, max_frames, edge))
@@ -311,6 +320,15 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig3", "Fig. 3: RMS ATE vs local-map size l_loc (EuRoC V102, V-SLAM, l_f=9)",
           "local", ("V102",), (STEREO,), ALL_POLICIES, l_locs=(10, 15, 20, 25, 30),
           notes="orbslam3 ignores l_loc (one cell)"),
+    Sweep("fig3-anchors", "Ablation (not in the paper): Fig. 3's l_loc = 10 cells with "
+          "selection.anchor_pool=minus-local (K_fixed from K_g,user minus the chosen K_loc)",
+          "local", ("V102",), (STEREO,), ("random", "drop_oldest", "orbbuf", "adaptslam"),
+          l_locs=(10,), overrides=("selection.anchor_pool=minus-local",),
+          notes="as fig3 at l_loc = 10; with the default pool (K_g,user minus every neighbour "
+          "of k) a neighbour the policy leaves out of K_loc can be neither local nor fixed, and "
+          "AdaptSLAM's compact K_loc touches few other edge keyframes (V102 seed 3: a quarter "
+          "of its BAs fixed nothing, Random's an eighth). This asks whether the narrower pool "
+          "is why Random beats AdaptSLAM at l_loc = 10"),
     Sweep("fig4", "Fig. 4: RMS ATE with half of all keyframes uploaded (global map)",
           "upload", PAPER_SEQUENCES, (STEREO, INERTIAL), ALL_POLICIES,
           constraints=(Constraint("fraction", 0.5),),

@@ -39,6 +39,17 @@ def test_each_policy_runs_through_the_device_loop(tmp_path: Path, synth, policy:
     assert len(lines[0].split()) == 8
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["keyframes"] == s["keyframes"]
+    windows = [json.loads(x) for x in (tmp_path / "local_mapping.jsonl").read_text().split("\n")
+               if x]
+    assert len(windows) == lm["processed"]                  # one line per processed keyframe
+    for w in windows:
+        assert w["local"][0] == w["kf_id"] and len(w["local"]) <= 1 + cfg.local_map_sizes(
+            "stereo")[0]
+        assert not set(w["local"]) & set(w["fixed"])
+    ran = [w["ba"] for w in windows if not w["ba"]["skipped"]]
+    assert len(ran) >= len(windows) - 1                     # the first keyframe: nothing to BA
+    for b in ran:
+        assert b["n_observations"] > 0 and b["final_error"] <= b["initial_error"] + 1e-9
     for stage in ("orb", "stereo", "track", "tracking"):
         assert {"p50", "p90", "p99"} <= set(s["latency_ms"][stage])
 

@@ -217,6 +217,21 @@ def test_constraint_filter() -> None:
         get_sweep("fig5").expand(constraints=("33",))
 
 
+def test_l_loc_filter() -> None:
+    f3 = get_sweep("fig3").expand(trials=2, l_locs=(10,))
+    assert {s.l_loc for s in f3 if s.policy != "orbslam3"} == {10}
+    assert len(f3) == (5 + 1) * 2                    # 5 bounded policies + orbslam3
+    full = {s.key for s in get_sweep("fig3").expand(trials=2)}
+    assert {s.key for s in f3} <= full               # the same runs, so the same keys
+    with pytest.raises(ValueError, match="l_loc"):
+        get_sweep("fig3").expand(l_locs=(12,))
+    with pytest.raises(ValueError, match="l_loc"):
+        get_sweep("fig2").expand(l_locs=(10,))
+    anchors = get_sweep("fig3-anchors").expand(trials=1)
+    assert {s.l_loc for s in anchors} == {10} and get_sweep("fig3-anchors").figure == "fig3"
+    assert all(s.overrides == ("selection.anchor_pool=minus-local",) for s in anchors)
+
+
 def test_ablation_overrides_reach_the_config_and_the_key() -> None:
     """A sweep's extra overrides end in every run's config and change its key; sweeps
     without them keep their keys (spec_dict leaves the empty field out)."""
