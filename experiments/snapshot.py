@@ -60,7 +60,12 @@ def export_snapshot(dest_root: Path, commit: str = "HEAD") -> tuple[Path, str]:
     try:
         with tarfile.open(fileobj=io.BytesIO(data)) as tf:
             tf.extractall(tmp, filter="data")
-        os.replace(tmp, dest)
+        try:
+            os.replace(tmp, dest)
+        except OSError:
+            # two sweeps started at once both exported it: the first rename won
+            if not (dest / "adaptslam" / "cli.py").is_file():
+                raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)

@@ -53,6 +53,19 @@ def test_snapshot_at_exports_a_known_commit_on_a_new_machine(tmp_path: Path) -> 
         snapshot_at(tmp_path, "fedcba9876")
 
 
+def test_two_sweeps_exporting_one_revision_at_once_both_get_it(tmp_path: Path) -> None:
+    """Two sweeps started together on a new machine export the same commit side by side; the
+    loser of the rename uses the winner's folder instead of failing."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
+                          text=True, check=True).stdout.strip()
+    with ThreadPoolExecutor(4) as ex:
+        got = list(ex.map(lambda _: snapshot_at(tmp_path, head[:9]), range(4)))
+    assert all(g == (tmp_path / head[:12], head) for g in got)
+    assert [p.name for p in tmp_path.iterdir()] == [head[:12]]     # no temp folder left
+
+
 def test_a_snapshot_sweep_resumes_only_its_own_revision(tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     """Run ids carry the snapshot's revision: a store holding trials of revision A (e.g.
