@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -11,8 +12,8 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit`, `upload-replay` and
-    `loop-replay` commands."""
+    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit`, `window-stats`,
+    `upload-replay` and `loop-replay` commands."""
     from experiments.sweeps import SWEEPS
 
     names = ", ".join(SWEEPS)
@@ -127,6 +128,23 @@ def register(subparsers: Any) -> None:
                      "device and edge-map ATE, dropped frames, keyframes made and acked, "
                      "resends, edge keyframe span, frames > 5 s from the edge map, loops")
     pa.set_defaults(func=_loop_audit)
+
+    pw = subparsers.add_parser(
+        "window-stats", help="local-map windows of device runs (K_loc, K_fixed, BA coverage)",
+        description=(
+            "For each run folder (a sweep run, or an `adaptslam run --out` folder) read "
+            "local_mapping.jsonl, one line per keyframe with the K_loc and K_fixed the policy "
+            "chose and what the local BA did, and print: BAs run and not applied, mean "
+            "|K_loc| (new keyframe excluded) and |K_fixed|, the share of BAs that fixed nothing, "
+            "map points per BA and observations per point, how often k-1 was in K_loc, and the "
+            "median K_loc age in keyframes; beside the run's RMS ATE and lost frames."),
+    )
+    pw.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
+    pw_out = pw.add_mutually_exclusive_group()
+    pw_out.add_argument("--json", action="store_true", help="one JSON object per run")
+    pw_out.add_argument("--by-policy", action="store_true",
+                        help="one row per (sweep, policy, l_loc): the means over its runs")
+    pw.set_defaults(func=_window_stats)
 
     pu = subparsers.add_parser(
         "upload-replay", help="replay the upload policies on a recorded keyframe graph",
@@ -382,6 +400,27 @@ def _loop_replay(args: argparse.Namespace) -> int:
             print(w + "\n")
     if out is not None:
         out.close()
+    return 0
+
+
+def _window_stats(args: argparse.Namespace) -> int:
+    import json
+
+    from experiments.window_stats import MissingWindowFileError, markdown, run_window_stats
+
+    rows = []
+    for d in args.runs:
+        try:
+            rows.append(run_window_stats(d))
+        except MissingWindowFileError as e:   # a run still going, or older code: say, go on
+            print(f"window-stats: skipped {e}", file=sys.stderr)
+    if not rows:
+        raise ValueError("window-stats: none of the run folders has a local_mapping.jsonl")
+    if args.json:
+        for r in rows:
+            print(json.dumps(r))
+        return 0
+    print(markdown(rows, by_policy=args.by_policy))
     return 0
 
 

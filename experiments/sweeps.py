@@ -324,8 +324,9 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "selection.anchor_pool=minus-local (K_fixed from K_g,user minus the chosen K_loc)",
           "local", ("V102",), (STEREO,), ("random", "drop_oldest", "orbbuf", "adaptslam"),
           l_locs=(10, 30), overrides=("selection.anchor_pool=minus-local",),
-          notes="as fig3 at l_loc = 10 and 30 (the ends of its rise claim); with the default pool (K_g,user minus every neighbour "
-          "of k) a neighbour the policy leaves out of K_loc can be neither local nor fixed, and "
+          notes="as fig3 at l_loc = 10 and 30 (the ends of its rise claim); with the default "
+          "pool (K_g,user minus every neighbour of k) a neighbour the policy leaves out of "
+          "K_loc can be neither local nor fixed, and "
           "AdaptSLAM's compact K_loc touches few other edge keyframes (V102 seed 3: a quarter "
           "of its BAs fixed nothing, Random's an eighth). This asks whether the narrower pool "
           "is why Random beats AdaptSLAM at l_loc = 10"),
