@@ -112,6 +112,15 @@ def export_runs(store: ResultsStore, path: Path, run_ids: Iterable[str]) -> Merg
     other lines are kept; a line whose run_id the store holds is replaced by the store's row
     when they differ. Written atomically, lines sorted by (created_utc, run_id)."""
     have = {r["run"]["run_id"]: r for r in read_archive(path)} if path.exists() else {}
+    count = _merge(store, have, run_ids)
+    _write_lines(path, list(have.values()))
+    return count
+
+
+def _merge(store: ResultsStore, have: dict[str, dict[str, Any]],
+           run_ids: Iterable[str]) -> MergeCount:
+    """Put the store's rows of `run_ids` into `have` (run_id → archive record), counting
+    what was added, replaced or already equal."""
     count = MergeCount()
     for rid in run_ids:
         rec = record(store, rid)
@@ -120,11 +129,9 @@ def export_runs(store: ResultsStore, path: Path, run_ids: Iterable[str]) -> Merg
             count.added += 1
         elif _canon(old) == _canon(rec):
             count.unchanged += 1
-            continue
         else:
             count.replaced += 1
         have[rid] = rec
-    _write_lines(path, list(have.values()))
     return count
 
 
@@ -152,17 +159,7 @@ def export_sweep(store: ResultsStore, folder: Path, sweep: str,
     for f in olds:
         for rec in read_archive(f):
             have[rec["run"]["run_id"]] = rec
-    count = MergeCount()
-    for rid in run_ids:
-        rec = record(store, rid)
-        old = have.get(rid)
-        if old is None:
-            count.added += 1
-        elif _canon(old) == _canon(rec):
-            count.unchanged += 1
-        else:
-            count.replaced += 1
-        have[rid] = rec
+    count = _merge(store, have, run_ids)
     by_file: dict[str, list[dict[str, Any]]] = {}
     for rec in have.values():
         by_file.setdefault(archive_name(sweep, rec["run"]["git_rev"]), []).append(rec)
