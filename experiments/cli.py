@@ -12,7 +12,7 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit`, `window-stats`,
+    """Add the `sweep`, `sweep-budget`, `paper-report`, `loop-audit`, `window-stats`, `span-ate`,
     `upload-replay` and `loop-replay` commands."""
     from experiments.sweeps import SWEEPS
 
@@ -145,6 +145,22 @@ def register(subparsers: Any) -> None:
     pw_out.add_argument("--by-policy", action="store_true",
                         help="one row per (sweep, policy, l_loc): the means over its runs")
     pw.set_defaults(func=_window_stats)
+
+    ps = subparsers.add_parser(
+        "span-ate", help="two upload policies' edge maps compared over the span both cover",
+        description=(
+            "For sweep run folders with an edge map (device/global_map.txt), pair the runs that "
+            "differ only in the upload policy (same sweep, revision, sequence, mode, "
+            "constraint, seed) and give both maps' RMS ATE over their own keyframes (Fig. 4's "
+            "metric) and over the time span both maps cover, each re-aligned to ground truth "
+            "there; then the claim (reduction of POLICY's ATE against BASELINE's, mean over "
+            "sequences, bootstrap CI, verdict) on both. Folders that cannot be paired are "
+            "named on stderr."))
+    ps.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
+    ps.add_argument("--policy", default="adaptslam", help="upload policy A (adaptslam)")
+    ps.add_argument("--baseline", default="orbbuf", help="upload policy B (orbbuf)")
+    ps.add_argument("--json", action="store_true", help="one JSON object per pair")
+    ps.set_defaults(func=_span_ate)
 
     pu = subparsers.add_parser(
         "upload-replay", help="replay the upload policies on a recorded keyframe graph",
@@ -421,6 +437,27 @@ def _window_stats(args: argparse.Namespace) -> int:
             print(json.dumps(r))
         return 0
     print(markdown(rows, by_policy=args.by_policy))
+    return 0
+
+
+def _span_ate(args: argparse.Namespace) -> int:
+    import json
+
+    from experiments.span_ate import markdown, pair_rows, run_pairs
+    from sequences import load_groundtruth
+
+    runs, skipped = run_pairs(args.runs)
+    for m in skipped:
+        print(f"span-ate: skipped {m}", file=sys.stderr)
+    rows = pair_rows(runs, args.policy, args.baseline, load_groundtruth)
+    if not rows:
+        raise ValueError(f"span-ate: no pair of {args.policy} and {args.baseline} runs among "
+                         f"the {len(args.runs)} folders")
+    if args.json:
+        for r in rows:
+            print(json.dumps(r, default=float))
+        return 0
+    print(markdown(rows, args.policy, args.baseline))
     return 0
 
 
