@@ -196,12 +196,22 @@ def paper_claim(sweep: str, mode: str, policy: str, baseline: str) -> Any:
     return None
 
 
+def _sweep_sequences(sweep: str) -> tuple[str, ...]:
+    """The sequences of a named sweep (experiments.sweeps), () for an unknown name: a claim
+    gets a verdict only with all of them, as in the report."""
+    from experiments.sweeps import SWEEPS
+
+    s = SWEEPS.get(sweep)
+    return tuple(s.sequences) if s is not None else ()
+
+
 def summary(rows: Sequence[dict[str, Any]], policy: str, baseline: str
             ) -> list[dict[str, Any]]:
     """Per (sweep, rev, mode, constraint): the reduction of `policy`'s ATE against
     `baseline`'s over the sequences (experiments.claims.estimate, mean of per-sequence
     1 − mean_a / mean_b with a bootstrap CI) on the full maps and on the common spans, and the
-    paper claim's verdict for each where there is one."""
+    paper claim's verdict for each where there is one (insufficient data unless every
+    sequence of the sweep is in)."""
     from experiments.claims import estimate, verdict
 
     out = []
@@ -215,10 +225,18 @@ def summary(rows: Sequence[dict[str, Any]], policy: str, baseline: str
         row: dict[str, Any] = {"sweep": sweep, "rev": rev, "mode": mode,
                                "constraint": constraint,
                                "paper": claim.paper if claim else None}
+        want = _sweep_sequences(str(sweep))
         for which in ("full", "common"):
-            est = estimate("reduction", [by[which][s] for s in sorted(by.get(which, {}))])
+            have = sorted(by.get(which, {}))
+            est = estimate("reduction", [by[which][s] for s in have])
             row[which] = est
-            row[f"{which}_verdict"] = verdict("reduction", claim.paper, est) if claim else "–"
+            if claim is None:
+                row[f"{which}_verdict"] = "–"
+            elif want and len(set(want) & set(have)) < len(want):
+                row[f"{which}_verdict"] = (f"insufficient data ({len(set(want) & set(have))} "
+                                           f"of {len(want)} sequences)")
+            else:
+                row[f"{which}_verdict"] = verdict("reduction", claim.paper, est)
         out.append(row)
     return out
 

@@ -128,6 +128,8 @@ def test_pairs_group_by_seed_and_skip_unpairable(tmp_path: Path) -> None:
     assert s["full"].value > 0.3                                   # short map "wins" ...
     assert abs(s["common"].value) < 0.15                           # ... not on its span
     assert s["full"].cells == 1 and s["full"].min_trials == 2
+    # a verdict needs every sequence of the sweep, as in the report
+    assert s["full_verdict"] == s["common_verdict"] == "insufficient data (0 of 5 sequences)"
     md = markdown(rows, "adaptslam", "orbbuf")
     assert "| fig4 @abc123d | SYN | stereo | fraction=0.5 | 2 |" in md
 
