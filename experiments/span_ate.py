@@ -31,6 +31,7 @@ from evaluation.ate import PoseArrays, as_pose_arrays, ate_rmse
 MIN_POSES = 3            # Umeyama needs three positions
 GLOBAL_MAP_FILE = "global_map.txt"
 GROUP_FIELDS = ("sweep", "rev", "sequence", "mode", "constraint", "seed")
+WHICH = ("full", "common", "device")   # edge map, edge map on the common span, device
 
 
 class SpanError(ValueError):
@@ -45,6 +46,7 @@ class EdgeMapRun:
     policy: str
     group: tuple[Any, ...]
     poses: PoseArrays
+    device_ate_m: float = float("nan")    # RMS ATE of the device trajectory (summary.json)
 
 
 def common_span(a: PoseArrays, b: PoseArrays) -> tuple[float, float]:
@@ -113,6 +115,8 @@ def pair_rows(runs: Iterable[EdgeMapRun], policy: str, baseline: str,
         align = "sim3" if str(fields["mode"]).startswith("mono") else "se3"
         rows.append({**fields, "a_run": pols[policy].run_dir.name,
                      "b_run": pols[baseline].run_dir.name,
+                     "a_device": pols[policy].device_ate_m,
+                     "b_device": pols[baseline].device_ate_m,
                      **pair_row(gts[seq], pols[policy].poses, pols[baseline].poses, align)})
     return rows
 
@@ -120,7 +124,8 @@ def pair_rows(runs: Iterable[EdgeMapRun], policy: str, baseline: str,
 def cells(rows: Sequence[dict[str, Any]], which: str
           ) -> dict[tuple[Any, ...], tuple[list[float], list[float]]]:
     """Per (sweep, rev, sequence, mode, constraint): (policy values, baseline values) of
-    `which` ("full" or "common"), NaNs left out; for experiments.claims.estimate."""
+    `which` ("full", "common" or "device"), pairs with a NaN left out; for
+    experiments.claims.estimate."""
     out: dict[tuple[Any, ...], tuple[list[float], list[float]]] = {}
     for r in rows:
         key = tuple(r[f] for f in GROUP_FIELDS[:-1])
@@ -168,7 +173,18 @@ def load_run(run_dir: Path) -> EdgeMapRun:
     rev = run_dir.name.rsplit("-", 1)[1] if "-" in run_dir.name else ""
     group = (spec.get("sweep") or "", rev, spec["sequence"], spec["mode"], constraint,
              int(spec["seed"]))
-    return EdgeMapRun(run_dir, str(policy), group, poses)
+    return EdgeMapRun(run_dir, str(policy), group, poses, _device_ate(gm.parent))
+
+
+def _device_ate(device_dir: Path) -> float:
+    """summary.json's device RMS ATE [m] beside the edge map, NaN when absent or unreadable."""
+    import json
+
+    try:
+        s = json.loads((device_dir / "summary.json").read_text(encoding="utf-8"))
+        return float(s["ate"]["rmse_m"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return float("nan")
 
 
 def run_pairs(run_dirs: Iterable[Path]) -> tuple[list[EdgeMapRun], list[str]]:
@@ -216,7 +232,7 @@ def summary(rows: Sequence[dict[str, Any]], policy: str, baseline: str
 
     out = []
     groups: dict[tuple[Any, ...], dict[str, dict[Any, Any]]] = defaultdict(dict)
-    for which in ("full", "common"):
+    for which in WHICH:
         for key, ab in cells(rows, which).items():
             sweep, rev, seq, mode, constraint = key
             groups[(sweep, rev, mode, constraint)].setdefault(which, {})[seq] = ab
@@ -226,11 +242,11 @@ def summary(rows: Sequence[dict[str, Any]], policy: str, baseline: str
                                "constraint": constraint,
                                "paper": claim.paper if claim else None}
         want = _sweep_sequences(str(sweep))
-        for which in ("full", "common"):
+        for which in WHICH:
             have = sorted(by.get(which, {}))
             est = estimate("reduction", [by[which][s] for s in have])
             row[which] = est
-            if claim is None:
+            if claim is None or which == "device":    # the claim is on the edge map
                 row[f"{which}_verdict"] = "–"
             elif want and len(set(want) & set(have)) < len(want):
                 row[f"{which}_verdict"] = (f"insufficient data ({len(set(want) & set(have))} "
@@ -246,12 +262,14 @@ def _pct(x: float) -> str:
 
 
 def markdown(rows: Sequence[dict[str, Any]], policy: str, baseline: str) -> str:
-    """Two tables: the pairs' means per cell, then the claim on full maps vs common spans."""
-    lines = [f"Pairs {policy} (a) / {baseline} (b): edge-map RMS ATE [m] over each map's own "
-             "keyframes (full) and over the span both maps cover (common); spans in s.", "",
+    """Two tables: the pairs' means per cell, then the claim on full maps, on common spans
+    and on the device trajectories."""
+    lines = [f"Pairs {policy} (a) / {baseline} (b), means over the pairs: edge-map RMS ATE [m] "
+             "over each map's own keyframes (full) and over the span both maps cover (common), "
+             "device-trajectory RMS ATE [m]; spans in s from the start of the ground truth.", "",
              "| sweep @rev | sequence | mode | constraint | pairs | a full | b full | a common "
-             "| b common | a span | b span | common span |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| b common | a device | b device | a span | b span | common span |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by_cell: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         by_cell[tuple(r[f] for f in GROUP_FIELDS[:-1])].append(r)
@@ -268,19 +286,20 @@ def markdown(rows: Sequence[dict[str, Any]], policy: str, baseline: str) -> str:
         lines.append(
             f"| {sweep} @{rev[:7]} | {seq} | {mode} | {cons} | {len(rs)} | {m(rs, 'a_full'):.4f} "
             f"| {m(rs, 'b_full'):.4f} | {m(rs, 'a_common'):.4f} | {m(rs, 'b_common'):.4f} "
-            f"| {span['a']} | {span['b']} | {m(rs, 't0'):.0f}–{m(rs, 't1'):.0f} |")
+            f"| {m(rs, 'a_device'):.4f} | {m(rs, 'b_device'):.4f} | {span['a']} | {span['b']} "
+            f"| {m(rs, 't0'):.0f}–{m(rs, 't1'):.0f} |")
     lines += ["", f"Reduction of {policy}'s ATE against {baseline}'s, mean over sequences "
               "(95 % bootstrap CI; verdict by the report's rule):", "",
               "| sweep @rev | mode | constraint | paper | full maps | verdict | common span "
-              "| verdict |", "|---|---|---|---|---|---|---|---|"]
+              "| verdict | device trajectories |", "|---|---|---|---|---|---|---|---|---|"]
     for s in summary(rows, policy, baseline):
         cols = []
-        for which in ("full", "common"):
+        for which in WHICH:
             e = s[which]
             cols.append("–" if e is None else f"{_pct(e.value)} [{_pct(e.lo)}, {_pct(e.hi)}] "
                         f"({e.cells} seq., N ≥ {e.min_trials})")
         paper = "–" if s["paper"] is None else _pct(s["paper"])
         lines.append(f"| {s['sweep']} @{str(s['rev'])[:7]} | {s['mode']} | {s['constraint']} "
                      f"| {paper} | {cols[0]} | {s['full_verdict']} | {cols[1]} "
-                     f"| {s['common_verdict']} |")
+                     f"| {s['common_verdict']} | {cols[2]} |")
     return "\n".join(lines)

@@ -130,8 +130,17 @@ def test_pairs_group_by_seed_and_skip_unpairable(tmp_path: Path) -> None:
     assert s["full"].cells == 1 and s["full"].min_trials == 2
     # a verdict needs every sequence of the sweep, as in the report
     assert s["full_verdict"] == s["common_verdict"] == "insufficient data (0 of 5 sequences)"
+    assert s["device"] is None                     # no summary.json: no device ATE
     md = markdown(rows, "adaptslam", "orbbuf")
     assert "| fig4 @abc123d | SYN | stereo | fraction=0.5 | 2 |" in md
+
+
+def test_device_ate_is_read_beside_the_map(tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, "r1-abc", _gt().subset(np.arange(10)))
+    (d / "device" / "summary.json").write_text(json.dumps({"ate": {"rmse_m": 0.0123}}))
+    assert load_run(d).device_ate_m == pytest.approx(0.0123)
+    (d / "device" / "summary.json").write_text("{not json")
+    assert np.isnan(load_run(d).device_ate_m)
 
 
 def test_load_run_names_the_bad_file(tmp_path: Path) -> None:
