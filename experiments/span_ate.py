@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from evaluation.ate import PoseArrays, as_pose_arrays, ate_rmse
+from experiments.global_map_eval import GLOBAL_MAP_FILE, align_for
 
 MIN_POSES = 3            # Umeyama needs three positions
-GLOBAL_MAP_FILE = "global_map.txt"
 GROUP_FIELDS = ("sweep", "rev", "sequence", "mode", "constraint", "seed")
 WHICH = ("full", "common", "device")   # edge map, edge map on the common span, device
 
@@ -112,7 +112,7 @@ def pair_rows(runs: Iterable[EdgeMapRun], policy: str, baseline: str,
         seq = str(fields["sequence"])
         if seq not in gts:
             gts[seq] = as_pose_arrays(groundtruth(seq))
-        align = "sim3" if str(fields["mode"]).startswith("mono") else "se3"
+        align = align_for(str(fields["mode"]))
         rows.append({**fields, "a_run": pols[policy].run_dir.name,
                      "b_run": pols[baseline].run_dir.name,
                      "a_device": pols[policy].device_ate_m,
