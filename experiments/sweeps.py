@@ -336,6 +336,21 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "budget below the keyframe rate AdaptSLAM's connected greedy back-fills the oldest "
           "gap and the edge map lags the device (80 Mbit/s: keyframes of 0-44 s of 83.5 s "
           "uploaded). This asks whether a freshness horizon changes the comparison"),
+    Sweep("fig4-horizon", "Ablation (not in the paper): Fig. 4's V cells (AdaptSLAM, ORBBuf) "
+          "with upload candidates limited to keyframes of the last 10 s",
+          "upload", PAPER_SEQUENCES, (STEREO,), ("orbbuf", "adaptslam"),
+          constraints=(Constraint("fraction", 0.5),),
+          overrides=("upload.candidate_horizon_s=10",),
+          notes="as fig4 V; there AdaptSLAM's connected greedy grows the edge map from the "
+          "first keyframe and it stops at 46-70 s of 84-144 s (ORBBuf's at 82-138 s), so its "
+          "lower edge-map ATE comes with a 45 % higher device ATE (session 25, span-ate). This "
+          "asks whether fresh candidates keep the edge-map gain and remove the device loss"),
+    Sweep("fig4-vi-noise30-horizon", "Ablation (not in the paper): fig4-vi-noise30 "
+          "(AdaptSLAM, ORBBuf) with upload candidates limited to keyframes of the last 10 s",
+          "upload", PAPER_SEQUENCES, (INERTIAL,), ("orbbuf", "adaptslam"),
+          constraints=(Constraint("fraction", 0.5),),
+          overrides=("run.imu_noise_scale=30", "upload.candidate_horizon_s=10"),
+          notes="as fig4-vi-noise30 (VI, IMU noise densities x 30) with fig4-horizon's rule"),
     Sweep("fig6-horizon", "Ablation (not in the paper): Fig. 6 with upload candidates "
           "limited to keyframes of the last 10 s",
           "both", ("V102",), (STEREO,), ("orbbuf", "adaptslam"),
