@@ -1,5 +1,5 @@
-"""`adaptslam report`, `adaptslam evaluate` and `adaptslam results` (heavy imports stay inside
-the handlers)."""
+"""`adaptslam report`, `adaptslam evaluate`, `adaptslam results` and `adaptslam ablation` (heavy
+imports stay inside the handlers)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ DB_NAME = "results.sqlite"
 
 
 def register(subparsers: Any) -> None:
-    """Add the `report`, `evaluate` and `results` commands."""
+    """Add the `report`, `evaluate`, `results` and `ablation` commands."""
     pr = subparsers.add_parser(
         "report", help="tables, Markdown + PNG plots and run.rrd from stored runs or a run dir",
         description=(
@@ -97,6 +97,27 @@ def register(subparsers: Any) -> None:
                     help="archive folder: export writes <OUT>/<sweep>@<rev12>.jsonl, import reads "
                     "<OUT>/*.jsonl when no files are given (default docs/results)")
     pa.set_defaults(func=_results)
+
+    pb = subparsers.add_parser(
+        "ablation", help="an ablation sweep's runs against its base sweep's, from the archives",
+        description=(
+            "Compare two results archives (BASE, ABLATION: docs/results/<sweep>@<rev12>.jsonl "
+            "files, or their names `<sweep>@<rev>` looked up in docs/results): cells matched "
+            "by sequence, mode, constraint, policy and l_loc, on the seeds both hold (--seeds "
+            "all: every trial). Prints each cell's device and edge-map RMS ATE on both sides, "
+            "where the edge maps end and their wrong loops; the ablation's effect per policy "
+            "(reduction of the ATE against the base, mean over sequences, 95 % bootstrap CI); "
+            "and --policy against --baseline inside each archive. Needs no run folders."),
+    )
+    pb.add_argument("base", metavar="BASE", help="archive of the base sweep")
+    pb.add_argument("ablation", metavar="ABLATION", help="archive of the ablation sweep")
+    pb.add_argument("--policy", default="adaptslam", help="policy A of the contrast (adaptslam)")
+    pb.add_argument("--baseline", default="orbbuf", help="policy B of the contrast (orbbuf)")
+    pb.add_argument("--seeds", choices=("common", "all"), default="common",
+                    help="trials to compare: the seeds both archives hold (default) or all")
+    pb.add_argument("--json", action="store_true",
+                    help="one JSON object (cells, effects, contrasts) instead of tables")
+    pb.set_defaults(func=_ablation)
 
 
 def _default_db(db: Path | None, root: Path) -> Path:
@@ -235,4 +256,46 @@ def _results(args: argparse.Namespace) -> int:
             names = ", ".join(f.name for f in files)
             print(f"{sweep}: {c.added} runs added, {c.replaced} updated, {c.unchanged} unchanged"
                   f" -> {folder}/ {names}")
+    return 0
+
+
+def archive_path(name: str, folder: Path) -> Path:
+    """`name` as a file if it is one, else the archive `<sweep>@<rev>` names in `folder` (a
+    revision prefix of ≥ 7 hex digits matches); ValueError saying what was looked for."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    sweep, _, rev = name.removesuffix(".jsonl").partition("@")
+    if not rev:
+        raise ValueError(f"{name}: no such archive file (give a path or <sweep>@<rev>)")
+    hits = sorted(folder.glob(f"{sweep}@{rev}*.jsonl")) if len(rev) >= 7 else []
+    if len(hits) != 1:
+        what = "no" if not hits else f"{len(hits)}"
+        raise ValueError(f"{name}: {what} archive files {folder}/{sweep}@{rev}*.jsonl "
+                         "(a revision prefix needs ≥ 7 hex digits)")
+    return hits[0]
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from adaptslam.paths import PROJECT_ROOT
+    from evaluation.archive import read_archive
+    from experiments import ablation as ab
+
+    folder = PROJECT_ROOT / "docs" / "results"
+    paths = [archive_path(n, folder) for n in (args.base, args.ablation)]
+    base, abl = (ab.run_points(read_archive(p), str(p)) for p in paths)
+    cells = ab.matched_cells(base, abl, args.seeds)
+    if not cells:
+        raise ValueError(f"ablation: {paths[0].name} and {paths[1].name} share no cell "
+                         "(sequence, mode, constraint, policy, l_loc)")
+    used = {side: {(r.cell, r.seed) for pair in cells.values() for r in pair[i]}
+            for i, side in enumerate(("base", "ablation"))}
+    contrasts = {side: ab.policy_contrasts(pts, args.policy, args.baseline, used[side])
+                 for side, pts in (("base", base), ("ablation", abl))}
+    rows, effects = ab.cell_rows(cells), ab.ablation_effects(cells)
+    if args.json:
+        print(json.dumps({"base": str(paths[0]), "ablation": str(paths[1]), "cells": rows,
+                          "effects": effects, "contrasts": contrasts}, default=float))
+        return 0
+    print(ab.markdown(paths[0].name, paths[1].name, rows, effects, contrasts))
     return 0
