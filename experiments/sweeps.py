@@ -320,11 +320,12 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("fig3", "Fig. 3: RMS ATE vs local-map size l_loc (EuRoC V102, V-SLAM, l_f=9)",
           "local", ("V102",), (STEREO,), ALL_POLICIES, l_locs=(10, 15, 20, 25, 30),
           notes="orbslam3 ignores l_loc (one cell)"),
-    Sweep("fig3-anchors", "Ablation (not in the paper): Fig. 3's l_loc = 10 and 30 cells with "
+    Sweep("fig3-anchors", "Ablation (not in the paper): Fig. 3's grid with "
           "selection.anchor_pool=minus-local (K_fixed from K_g,user minus the chosen K_loc)",
           "local", ("V102",), (STEREO,), ("random", "drop_oldest", "orbbuf", "adaptslam"),
-          l_locs=(10, 30), overrides=("selection.anchor_pool=minus-local",),
-          notes="as fig3 at l_loc = 10 and 30 (the ends of its rise claim); with the default "
+          l_locs=(10, 15, 20, 25, 30), overrides=("selection.anchor_pool=minus-local",),
+          notes="as fig3 at every l_loc (sessions 23-24 ran l_loc = 10 and 30, the ends of "
+          "its rise claim: `--l-locs 10 30`); with the default "
           "pool (K_g,user minus every neighbour of k) a neighbour the policy leaves out of "
           "K_loc can be neither local nor fixed, and "
           "AdaptSLAM's compact K_loc touches few other edge keyframes (V102 seed 3: a quarter "

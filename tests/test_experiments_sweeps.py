@@ -228,7 +228,8 @@ def test_l_loc_filter() -> None:
     with pytest.raises(ValueError, match="l_loc"):
         get_sweep("fig2").expand(l_locs=(10,))
     anchors = get_sweep("fig3-anchors").expand(trials=1)
-    assert {s.l_loc for s in anchors} == {10, 30} and get_sweep("fig3-anchors").figure == "fig3"
+    assert {s.l_loc for s in anchors} == {10, 15, 20, 25, 30}
+    assert get_sweep("fig3-anchors").figure == "fig3"
     assert all(s.overrides == ("selection.anchor_pool=minus-local",) for s in anchors)
 
 
