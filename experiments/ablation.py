@@ -196,6 +196,10 @@ def _m(v: float | None) -> str:
     return "–" if v is None else f"{v:.4f}"
 
 
+def _with_l_loc(name: str, l_loc: Any) -> str:
+    return name + (f" l_loc={l_loc}" if l_loc is not None else "")
+
+
 def _span(v: tuple[float, float] | None) -> str:
     return "–" if v is None else f"{v[0]:.0f}–{v[1]:.0f}"
 
@@ -209,7 +213,7 @@ def markdown(base_name: str, ablation_name: str, rows: list[dict[str, Any]],
          "| edge map base | edge map abl. | map ends base | map ends abl. | trajectory [s] "
          "| wrong loops base / abl. |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        pol = r["policy"] + (f" l_loc={r['l_loc']}" if r["l_loc"] is not None else "")
+        pol = _with_l_loc(r["policy"], r["l_loc"])
         tr = "–" if r["trajectory_s"] is None else f"{r['trajectory_s']:.0f}"
         L.append(f"| {r['sequence']} | {r['mode']} | {r['constraint']} | {pol} "
                  f"| {r['n_base']} / {r['n_ablation']} | {_m(r['device_base'])} "
@@ -222,7 +226,7 @@ def markdown(base_name: str, ablation_name: str, rows: list[dict[str, Any]],
           "| mode | constraint | policy | metric | sequences | reduction [CI] |",
           "|---|---|---|---|---|---|"]
     for e in effects:
-        pol = e["policy"] + (f" l_loc={e['l_loc']}" if e["l_loc"] is not None else "")
+        pol = _with_l_loc(e["policy"], e["l_loc"])
         L.append(f"| {e['mode']} | {e['constraint']} | {pol} | {e['metric']} "
                  f"| {e['sequences']} | {_pct(e['estimate'])} |")
     for side, cs in contrasts.items():
@@ -234,7 +238,7 @@ def markdown(base_name: str, ablation_name: str, rows: list[dict[str, Any]],
               "| mode | constraint | metric | sequences | min N | reduction [CI] |",
               "|---|---|---|---|---|---|"]
         for c in cs:
-            con = c["constraint"] + (f" l_loc={c['l_loc']}" if c["l_loc"] is not None else "")
+            con = _with_l_loc(c["constraint"], c["l_loc"])
             L.append(f"| {c['mode']} | {con} | {c['metric']} | {c['sequences']} "
                      f"| {c['min_trials']} | {_pct(c['estimate'])} |")
     return "\n".join(L)
