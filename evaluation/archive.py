@@ -148,6 +148,23 @@ def sweep_files(folder: Path, sweep: str) -> list[Path]:
     return ([legacy] if legacy.exists() else []) + sorted(folder.glob(f"{sweep}@*.jsonl"))
 
 
+def find_archive(name: str, folder: Path) -> Path:
+    """`name` as a file if it is one, else the archive `<sweep>@<rev>` names in `folder` (a
+    revision prefix of ≥ 7 hex digits matches); ValueError saying what was looked for."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    sweep, _, rev = name.removesuffix(".jsonl").partition("@")
+    if not rev:
+        raise ValueError(f"{name}: no such archive file (give a path or <sweep>@<rev>)")
+    hits = sorted(folder.glob(f"{sweep}@{rev}*.jsonl")) if len(rev) >= 7 else []
+    if len(hits) != 1:
+        what = "no" if not hits else f"{len(hits)}"
+        raise ValueError(f"{name}: {what} archive files {folder}/{sweep}@{rev}*.jsonl "
+                         "(a revision prefix needs ≥ 7 hex digits)")
+    return hits[0]
+
+
 def export_sweep(store: ResultsStore, folder: Path, sweep: str,
                  run_ids: Iterable[str]) -> tuple[MergeCount, list[Path]]:
     """Merge the stored runs `run_ids` of `sweep` into its per-revision archive files in

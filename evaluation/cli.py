@@ -259,43 +259,22 @@ def _results(args: argparse.Namespace) -> int:
     return 0
 
 
-def archive_path(name: str, folder: Path) -> Path:
-    """`name` as a file if it is one, else the archive `<sweep>@<rev>` names in `folder` (a
-    revision prefix of ≥ 7 hex digits matches); ValueError saying what was looked for."""
-    p = Path(name)
-    if p.is_file():
-        return p
-    sweep, _, rev = name.removesuffix(".jsonl").partition("@")
-    if not rev:
-        raise ValueError(f"{name}: no such archive file (give a path or <sweep>@<rev>)")
-    hits = sorted(folder.glob(f"{sweep}@{rev}*.jsonl")) if len(rev) >= 7 else []
-    if len(hits) != 1:
-        what = "no" if not hits else f"{len(hits)}"
-        raise ValueError(f"{name}: {what} archive files {folder}/{sweep}@{rev}*.jsonl "
-                         "(a revision prefix needs ≥ 7 hex digits)")
-    return hits[0]
-
-
 def _ablation(args: argparse.Namespace) -> int:
     from adaptslam.paths import PROJECT_ROOT
-    from evaluation.archive import read_archive
+    from evaluation.archive import find_archive, read_archive
     from experiments import ablation as ab
 
     folder = PROJECT_ROOT / "docs" / "results"
-    paths = [archive_path(n, folder) for n in (args.base, args.ablation)]
+    paths = [find_archive(n, folder) for n in (args.base, args.ablation)]
     base, abl = (ab.run_points(read_archive(p), str(p)) for p in paths)
-    cells = ab.matched_cells(base, abl, args.seeds)
-    if not cells:
+    out = ab.compare(base, abl, args.policy, args.baseline, args.seeds)
+    if not out["cells"]:
         raise ValueError(f"ablation: {paths[0].name} and {paths[1].name} share no cell "
                          "(sequence, mode, constraint, policy, l_loc)")
-    used = {side: {(r.cell, r.seed) for pair in cells.values() for r in pair[i]}
-            for i, side in enumerate(("base", "ablation"))}
-    contrasts = {side: ab.policy_contrasts(pts, args.policy, args.baseline, used[side])
-                 for side, pts in (("base", base), ("ablation", abl))}
-    rows, effects = ab.cell_rows(cells), ab.ablation_effects(cells)
     if args.json:
-        print(json.dumps({"base": str(paths[0]), "ablation": str(paths[1]), "cells": rows,
-                          "effects": effects, "contrasts": contrasts}, default=float))
+        print(json.dumps({"base": str(paths[0]), "ablation": str(paths[1]), **out},
+                         default=float))
         return 0
-    print(ab.markdown(paths[0].name, paths[1].name, rows, effects, contrasts))
+    print(ab.markdown(paths[0].name, paths[1].name, out["cells"], out["effects"],
+                      out["contrasts"]))
     return 0

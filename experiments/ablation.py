@@ -186,6 +186,18 @@ def policy_contrasts(points: Sequence[RunPoint], policy: str, baseline: str,
     return out
 
 
+def compare(base: Sequence[RunPoint], ablation: Sequence[RunPoint], policy: str,
+            baseline: str, seeds: str = "common") -> dict[str, Any]:
+    """Everything `adaptslam ablation` prints: {cells: cell_rows, effects: ablation_effects,
+    contrasts: {base, ablation: policy_contrasts on the matched runs of each side}}."""
+    cells = matched_cells(base, ablation, seeds)
+    used = [{(r.cell, r.seed) for pair in cells.values() for r in pair[i]} for i in (0, 1)]
+    return {"cells": cell_rows(cells), "effects": ablation_effects(cells),
+            "contrasts": {side: policy_contrasts(pts, policy, baseline, used[i])
+                          for i, (side, pts) in enumerate((("base", base),
+                                                           ("ablation", ablation)))}}
+
+
 def _pct(est: dict[str, Any] | None) -> str:
     if est is None:
         return "–"

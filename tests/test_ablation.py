@@ -130,12 +130,12 @@ def test_cli_tables_json_and_errors(tmp_path: Path) -> None:
 
 
 def test_archive_names_resolve_in_a_folder(tmp_path: Path) -> None:
-    from evaluation.cli import archive_path
+    from evaluation.archive import find_archive
 
     bp, _ = _archives(tmp_path)
-    assert archive_path("fig4@0123456", tmp_path) == bp
-    assert archive_path(str(bp), tmp_path) == bp
+    assert find_archive("fig4@0123456", tmp_path) == bp
+    assert find_archive(str(bp), tmp_path) == bp
     with pytest.raises(ValueError, match="≥ 7 hex"):
-        archive_path("fig4@0123", tmp_path)
+        find_archive("fig4@0123", tmp_path)
     with pytest.raises(ValueError, match="no such archive"):
-        archive_path("fig4", tmp_path)
+        find_archive("fig4", tmp_path)
