@@ -140,8 +140,12 @@ def cell_rows(cells: dict[CellKey, tuple[list[RunPoint], list[RunPoint]]]
     return rows
 
 
-def _est_dict(est: Estimate | None) -> dict[str, Any] | None:
-    return None if est is None else asdict(est)
+def _reduction(pairs: Iterable[tuple[list[float], list[float]]]
+               ) -> tuple[int, dict[str, Any] | None]:
+    """(cells with values on both sides, their experiments.claims.estimate as a dict or None)."""
+    kept = [p for p in pairs if p[0] and p[1]]
+    est: Estimate | None = estimate("reduction", kept)
+    return len(kept), None if est is None else asdict(est)
 
 
 def ablation_effects(cells: dict[CellKey, tuple[list[RunPoint], list[RunPoint]]]
@@ -154,11 +158,9 @@ def ablation_effects(cells: dict[CellKey, tuple[list[RunPoint], list[RunPoint]]]
     out = []
     for (mode, con, pol, l_loc), keys in sorted(groups.items(), key=str):
         for m in METRICS:
-            pairs = [(_vals(cells[k][1], m), _vals(cells[k][0], m)) for k in keys]
-            pairs = [p for p in pairs if p[0] and p[1]]
+            n, est = _reduction((_vals(cells[k][1], m), _vals(cells[k][0], m)) for k in keys)
             out.append({"mode": mode, "constraint": con, "policy": pol, "l_loc": l_loc,
-                        "metric": m, "sequences": len(pairs),
-                        "estimate": _est_dict(estimate("reduction", pairs) if pairs else None)})
+                        "metric": m, "sequences": n, "estimate": est})
     return out
 
 
@@ -177,12 +179,12 @@ def policy_contrasts(points: Sequence[RunPoint], policy: str, baseline: str,
     for (mode, con, l_loc), by_seq in sorted(groups.items(), key=str):
         both = [s for s in sorted(by_seq) if policy in by_seq[s] and baseline in by_seq[s]]
         for m in METRICS:
-            pairs = [(_vals(by_seq[s][policy], m), _vals(by_seq[s][baseline], m)) for s in both]
-            pairs = [p for p in pairs if p[0] and p[1]]
+            n, est = _reduction((_vals(by_seq[s][policy], m), _vals(by_seq[s][baseline], m))
+                                for s in both)
             out.append({"mode": mode, "constraint": con, "l_loc": l_loc, "metric": m,
-                        "policy": policy, "baseline": baseline, "sequences": len(pairs),
-                        "min_trials": min((min(len(a), len(b)) for a, b in pairs), default=0),
-                        "estimate": _est_dict(estimate("reduction", pairs) if pairs else None)})
+                        "policy": policy, "baseline": baseline, "sequences": n,
+                        "min_trials": 0 if est is None else est["min_trials"],
+                        "estimate": est})
     return out
 
 
